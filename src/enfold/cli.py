@@ -1,0 +1,59 @@
+"""The `enfold` command: parses arguments and calls the library."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .models.config import PRESETS, get_preset
+
+
+def _info(args: argparse.Namespace) -> int:
+    from .models.summary import format_counts, parameter_counts
+
+    for name in args.preset:
+        config = get_preset(name)
+        counts = parameter_counts(config)
+        if args.json:
+            print(json.dumps({"preset": name, "parameters": counts}))
+        else:
+            print(format_counts(config, counts))
+    return 0
+
+
+def _presets(args: argparse.Namespace) -> int:
+    if args.name:
+        print(json.dumps(get_preset(args.name).to_dict(), indent=2))
+    else:
+        for name in PRESETS:
+            print(name)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="enfold", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    info = sub.add_parser("info", help="parameter counts per component (built on the meta device, no weights)")
+    info.add_argument("--preset", nargs="+", default=list(PRESETS), choices=list(PRESETS))
+    info.add_argument("--json", action="store_true", help="one JSON line per preset")
+    info.set_defaults(func=_info)
+
+    presets = sub.add_parser("presets", help="list presets, or print one as JSON")
+    presets.add_argument("name", nargs="?")
+    presets.set_defaults(func=_presets)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"enfold {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,73 @@
+"""Action head D: a conditional flow-matching transformer over a chunk of actions, reading sg(z) and the state.
+
+Sequence [z tokens, state token | gamma(t) token, action tokens] with 1D RoPE. The prefix (z, state) attends only
+to itself, so its keys/values do not depend on t and are computed once per chunk (`context`), then reused by every
+Euler step; training uses the same two calls, so the cached path is the only path.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .config import ActionHeadConfig
+from .flow import FlowSchedule, euler_sample
+from .layers import HeadBlock, TimeEmbedding, rope_angles
+
+Context = list[tuple[torch.Tensor, torch.Tensor]]
+
+
+class ActionHead(nn.Module):
+    def __init__(self, config: ActionHeadConfig, z_dim: int, horizon: int) -> None:
+        super().__init__()
+        self.config = config
+        self.horizon = horizon
+        self.schedule = FlowSchedule(config.num_train_timesteps, config.flow_shift)
+        self.z_proj = nn.Linear(z_dim, config.hidden_size)
+        self.state_proj = nn.Linear(config.state_dim, config.hidden_size)
+        self.time_embed = TimeEmbedding(config.time_embed_dim, config.hidden_size)
+        self.action_in = nn.Linear(config.action_dim, config.hidden_size)
+        self.blocks = nn.ModuleList(
+            HeadBlock(config.hidden_size, config.num_heads, config.mlp_ratio) for _ in range(config.num_layers)
+        )
+        self.norm_out = nn.LayerNorm(config.hidden_size)
+        self.action_out = nn.Linear(config.hidden_size, config.action_dim)
+
+    def _rope(self, start: int, length: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        positions = torch.arange(start, start + length, device=device, dtype=torch.float32).unsqueeze(-1)
+        return rope_angles(positions, self.config.hidden_size // self.config.num_heads)
+
+    def context(self, z: torch.Tensor, state: torch.Tensor) -> Context:
+        """Keys/values of the prefix [z tokens, state token] in every block. z: (B, N, z_dim); state: (B, S)."""
+        x = torch.cat([self.z_proj(z), self.state_proj(state.to(z.dtype)).unsqueeze(1)], dim=1)
+        cos, sin = self._rope(0, x.shape[1], x.device)
+        context = []
+        for block in self.blocks:
+            x, kv = block(x, cos, sin)
+            context.append(kv)
+        return context
+
+    def velocity(self, noisy_actions: torch.Tensor, sigmas: torch.Tensor, context: Context) -> torch.Tensor:
+        """noisy_actions: (B, H, A); sigmas: (B,) -> predicted velocity (B, H, A)."""
+        x = torch.cat([self.time_embed(sigmas).unsqueeze(1), self.action_in(noisy_actions)], dim=1)
+        cos, sin = self._rope(context[0][0].shape[2], x.shape[1], x.device)
+        for block, kv in zip(self.blocks, context, strict=True):
+            x, _ = block(x, cos, sin, context=kv)
+        return self.action_out(self.norm_out(x[:, 1:]))
+
+    @torch.no_grad()
+    def sample(
+        self,
+        z: torch.Tensor,
+        state: torch.Tensor,
+        num_steps: int | None = None,
+        noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """An action chunk (B, H, A) by Euler integration from N(0, I); the context is computed once."""
+        context = self.context(z, state)
+        if noise is None:
+            shape = (z.shape[0], self.horizon, self.config.action_dim)
+            noise = torch.randn(shape, generator=generator, device="cpu").to(z.device, z.dtype)
+        sigmas = self.schedule.inference_sigmas(num_steps or self.config.sampling_steps, z.device)
+        return euler_sample(lambda x, s: self.velocity(x, s, context), noise, sigmas)

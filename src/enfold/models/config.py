@@ -1,0 +1,417 @@
+"""Typed, frozen configuration of an Enfold model and its named presets.
+
+One preset owns every size, horizon, stride, view layout and tap list; modules read them from here and nowhere else.
+Paper values come from shared/paper/enfold.tex, Appendix B, Table "training_configuration".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ViewLayout:
+    """One camera view and where it sits on the shared canvas that the encoder and the generator see."""
+
+    name: str
+    height: int
+    width: int
+    top: int = 0
+    left: int = 0
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """Predictive encoder U: a DINOv3 ViT with instruction tokens inserted into its stream."""
+
+    hidden_size: int = 1280
+    num_layers: int = 32
+    num_heads: int = 20
+    intermediate_size: int = 5120
+    num_register_tokens: int = 4
+    patch_size: int = 16
+    use_gated_mlp: bool = True
+    layerscale_value: float = 1.0
+    rope_theta: float = 100.0
+    text_insert_layer: int = 8  # instruction tokens join the stream before this block (0-based)
+    tap_layers: tuple[int, ...] = (7, 15, 23, 31)  # block outputs concatenated for the prediction head
+    z_dim: int = 1024
+    pretrained: str | None = None  # local DINOv3ViTModel directory (transformers format)
+
+
+@dataclass(frozen=True)
+class TextConfig:
+    """Frozen instruction encoder. `source` is "minilm" (the packaged all-MiniLM-L6-v2) or a local directory."""
+
+    source: str = "minilm"
+    pooled_dim: int = 384  # mean-pooled feature read by the encoder
+    token_dim: int = 384  # per-token feature read by the generator's cross-attention
+    token_layers: str = "last"  # "last" hidden state, or "all" hidden layers concatenated (Cosmos-Predict 2.5 style)
+    max_length: int = 64
+
+
+@dataclass(frozen=True)
+class GeneratorConfig:
+    """Video generator G: diffusers' CosmosTransformer3DModel over Wan-VAE latents."""
+
+    num_layers: int = 28
+    num_heads: int = 16
+    head_dim: int = 128
+    mlp_ratio: float = 4.0
+    text_embed_dim: int = 1024  # cross-attention width
+    adaln_lora_dim: int = 256
+    patch_size: tuple[int, int, int] = (1, 2, 2)
+    rope_scale: tuple[float, float, float] = (1.0, 3.0, 3.0)
+    max_size: tuple[int, int, int] = (128, 240, 240)
+    tap_layers: tuple[int, ...] = (7, 15, 23, 27)  # block outputs that form the G2R target
+    flow_shift: float = 5.0
+    sampling_steps: int = 35  # Euler steps of `imagine`
+    conditioning_sigma: float = 1e-4  # noise level the clean conditioning frame is presented at (Cosmos-Predict 2.5)
+    pretrained: str | None = None  # local diffusers directory (the transformer, or a pipeline with transformer/)
+
+    @property
+    def hidden_size(self) -> int:
+        return self.num_heads * self.head_dim
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    """Frozen AutoencoderKLWan (Wan 2.1, the tokenizer of Cosmos-Predict 2.5)."""
+
+    base_dim: int = 96
+    z_dim: int = 16
+    dim_mult: tuple[int, ...] = (1, 2, 4, 4)
+    num_res_blocks: int = 2
+    temporal_downsample: tuple[bool, ...] = (False, True, True)
+    pretrained: str | None = None  # local diffusers directory (the VAE, or a pipeline with vae/)
+
+    @property
+    def spatial_compression(self) -> int:
+        return 2 ** (len(self.dim_mult) - 1)
+
+    @property
+    def temporal_compression(self) -> int:
+        return 2 ** sum(self.temporal_downsample)
+
+
+@dataclass(frozen=True)
+class PredictionHeadConfig:
+    """Timestep-conditioned prediction head F: multi-level encoder tokens -> generator-state target."""
+
+    num_layers: int = 10
+    hidden_size: int = 1024
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    time_embed_dim: int = 256
+
+
+@dataclass(frozen=True)
+class ActionHeadConfig:
+    """Flow-matching action head D, reading sg(z) and the proprioceptive state."""
+
+    num_layers: int = 10
+    hidden_size: int = 1024
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    time_embed_dim: int = 256
+    action_dim: int = 7
+    state_dim: int = 8
+    num_train_timesteps: int = 1000
+    flow_shift: float = 5.0
+    sampling_steps: int = 10
+
+
+@dataclass(frozen=True)
+class TemporalConfig:
+    """Horizons of one training window."""
+
+    action_horizon: int = 32  # action chunk length
+    video_future_frames: int = 32  # raw future frames covered by the generator's clip
+    video_stride: int = 4  # temporal subsampling of that future before the VAE
+    replan_steps: int = 10  # actions executed before replanning
+
+    @property
+    def vae_future_frames(self) -> int:
+        return self.video_future_frames // self.video_stride
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    lambda_r2g: float = 1.0
+    lambda_task: float = 1.0
+    smooth_l1_beta: float = 1.0
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """Optimisation settings recorded with the preset (the trainer reads them)."""
+
+    global_batch_size: int = 128
+    epochs: int = 10
+    steps: int = 21_700
+    learning_rate: float = 1e-4
+    weight_decay: float = 0.01
+    precision: str = "bf16"
+
+
+@dataclass(frozen=True)
+class EnfoldConfig:
+    name: str
+    views: tuple[ViewLayout, ...]
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    text: TextConfig = field(default_factory=TextConfig)
+    generator: GeneratorConfig = field(default_factory=GeneratorConfig)
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    prediction_head: PredictionHeadConfig = field(default_factory=PredictionHeadConfig)
+    action_head: ActionHeadConfig = field(default_factory=ActionHeadConfig)
+    temporal: TemporalConfig = field(default_factory=TemporalConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    # --- derived geometry: computed here once so no module re-derives it ---------------------------------------
+
+    @property
+    def canvas_size(self) -> tuple[int, int]:
+        """(height, width) of the canvas the views are tiled on."""
+        return (
+            max(v.top + v.height for v in self.views),
+            max(v.left + v.width for v in self.views),
+        )
+
+    @property
+    def view_names(self) -> tuple[str, ...]:
+        return tuple(v.name for v in self.views)
+
+    @property
+    def encoder_grid(self) -> tuple[int, int]:
+        h, w = self.canvas_size
+        return h // self.encoder.patch_size, w // self.encoder.patch_size
+
+    @property
+    def latent_frames(self) -> int:
+        """Latent frames of one clip: the conditioning frame plus the compressed future."""
+        return 1 + self.temporal.vae_future_frames // self.vae.temporal_compression
+
+    @property
+    def generator_grid(self) -> tuple[int, int, int]:
+        """(T, H, W) token grid of the generator's future latents: the G2R target grid."""
+        h, w = self.canvas_size
+        s = self.vae.spatial_compression
+        _, ph, pw = self.generator.patch_size
+        return self.latent_frames - 1, h // s // ph, w // s // pw
+
+    @property
+    def g2r_target_dim(self) -> int:
+        return len(self.generator.tap_layers) * self.generator.hidden_size
+
+    @property
+    def multi_level_dim(self) -> int:
+        return len(self.encoder.tap_layers) * self.encoder.hidden_size
+
+    # --- (de)serialisation ---------------------------------------------------------------------------------------
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> EnfoldConfig:
+        return _from_dict(cls, data, "config")
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> EnfoldConfig:
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path}: not valid JSON ({err})") from err
+        try:
+            return cls.from_dict(data)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"{path}: {err}") from err
+
+    def replace(self, **changes: Any) -> EnfoldConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def _from_dict(cls: type, data: Any, where: str) -> Any:
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: expected an object, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ValueError(f"{where}: unknown keys {unknown}")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        kind = _NESTED.get((cls.__name__, name))
+        if kind is ViewLayout:
+            kwargs[name] = tuple(_from_dict(ViewLayout, v, f"{where}.{name}[{i}]") for i, v in enumerate(value))
+        elif kind is not None:
+            kwargs[name] = _from_dict(kind, value, f"{where}.{name}")
+        else:
+            kwargs[name] = tuple(value) if isinstance(value, list) else value
+    return cls(**kwargs)
+
+
+_NESTED: dict[tuple[str, str], type] = {
+    ("EnfoldConfig", "views"): ViewLayout,
+    ("EnfoldConfig", "encoder"): EncoderConfig,
+    ("EnfoldConfig", "text"): TextConfig,
+    ("EnfoldConfig", "generator"): GeneratorConfig,
+    ("EnfoldConfig", "vae"): VAEConfig,
+    ("EnfoldConfig", "prediction_head"): PredictionHeadConfig,
+    ("EnfoldConfig", "action_head"): ActionHeadConfig,
+    ("EnfoldConfig", "temporal"): TemporalConfig,
+    ("EnfoldConfig", "loss"): LossConfig,
+    ("EnfoldConfig", "training"): TrainingConfig,
+}
+
+
+def _validate(config: EnfoldConfig) -> None:
+    name = f"preset {config.name!r}"
+    if not config.views:
+        raise ValueError(f"{name}: at least one camera view is required")
+    if len(set(config.view_names)) != len(config.views):
+        raise ValueError(f"{name}: view names must be unique, got {list(config.view_names)}")
+    h, w = config.canvas_size
+    p = config.encoder.patch_size
+    if h % p or w % p:
+        raise ValueError(f"{name}: canvas {h}x{w} is not divisible by the encoder patch size {p}")
+    s = config.vae.spatial_compression
+    _, ph, pw = config.generator.patch_size
+    if h % (s * ph) or w % (s * pw):
+        raise ValueError(f"{name}: canvas {h}x{w} is not divisible by VAE compression x generator patch ({s * ph})")
+    enc = config.encoder
+    for layer in (*enc.tap_layers, enc.text_insert_layer):
+        if not 0 <= layer < enc.num_layers:
+            raise ValueError(f"{name}: encoder layer {layer} outside 0..{enc.num_layers - 1}")
+    for layer in config.generator.tap_layers:
+        if not 0 <= layer < config.generator.num_layers:
+            raise ValueError(f"{name}: generator tap {layer} outside 0..{config.generator.num_layers - 1}")
+    t = config.temporal
+    if t.video_future_frames % t.video_stride:
+        raise ValueError(
+            f"{name}: video_future_frames {t.video_future_frames} not divisible by stride {t.video_stride}"
+        )
+    if t.vae_future_frames % config.vae.temporal_compression:
+        raise ValueError(
+            f"{name}: {t.vae_future_frames} future VAE frames not divisible by the VAE's temporal compression "
+            f"{config.vae.temporal_compression}"
+        )
+    if not 0 < t.replan_steps <= t.action_horizon:
+        raise ValueError(f"{name}: replan_steps must be in 1..{t.action_horizon}")
+    if enc.hidden_size % enc.num_heads:
+        raise ValueError(f"{name}: encoder hidden_size {enc.hidden_size} not divisible by {enc.num_heads} heads")
+    for head_name in ("prediction_head", "action_head"):
+        head = getattr(config, head_name)
+        if head.hidden_size % head.num_heads or (head.hidden_size // head.num_heads) % 2:
+            raise ValueError(f"{name}: {head_name} head width must be even and divide hidden_size")
+
+
+# --- presets ---------------------------------------------------------------------------------------------------
+
+# Cosmos-Reason1-7B: hidden 3584 mean-pooled for the encoder; all 28 layers concatenated (100352) for the generator,
+# which is what Cosmos-Predict 2.5's cross-attention projection reads.
+_REASON1 = TextConfig(
+    source="nvidia/Cosmos-Reason1-7B", pooled_dim=3584, token_dim=28 * 3584, token_layers="all", max_length=128
+)
+
+
+def _paper(name: str, views: tuple[ViewLayout, ...], action_dim: int, state_dim: int, **over: Any) -> EnfoldConfig:
+    return EnfoldConfig(
+        name=name,
+        views=views,
+        text=_REASON1,
+        action_head=ActionHeadConfig(
+            num_layers=over.pop("action_layers", 10), action_dim=action_dim, state_dim=state_dim
+        ),
+        **over,
+    )
+
+
+PRESETS: dict[str, EnfoldConfig] = {
+    # LIBERO: front + wrist, 224x224 each, side by side on a 224x448 canvas.
+    "paper-libero": _paper(
+        "paper-libero",
+        (ViewLayout("front", 224, 224, 0, 0), ViewLayout("wrist", 224, 224, 0, 224)),
+        action_dim=7,
+        state_dim=8,
+    ),
+    # RoboTwin 2.0: front view over the two wrist views on a 384x320 canvas; dual-arm joint actions; replan 24.
+    "paper-robotwin": _paper(
+        "paper-robotwin",
+        (
+            ViewLayout("front", 192, 320, 0, 0),
+            ViewLayout("left_wrist", 192, 160, 192, 0),
+            ViewLayout("right_wrist", 192, 160, 192, 160),
+        ),
+        action_dim=14,
+        state_dim=14,
+        action_layers=16,
+        temporal=TemporalConfig(replan_steps=24),
+        training=TrainingConfig(global_batch_size=320, epochs=5, steps=94_925),
+    ),
+    # Real robot (AgileX dual arm): one frontal 256x320 view.
+    "paper-real": _paper(
+        "paper-real",
+        (ViewLayout("front", 256, 320),),
+        action_dim=14,
+        state_dim=14,
+        training=TrainingConfig(steps=40_800),
+    ),
+    # CPU size: every mechanism of the paper (text injection, multi-level taps every quarter of the depth, RoPE,
+    # concatenation conditioning, the same transformers/diffusers classes), two 64x64 views.
+    "tiny": EnfoldConfig(
+        name="tiny",
+        views=(ViewLayout("scene", 64, 64, 0, 0), ViewLayout("gripper", 64, 64, 0, 64)),
+        encoder=EncoderConfig(
+            hidden_size=64,
+            num_layers=4,
+            num_heads=4,
+            intermediate_size=128,
+            num_register_tokens=4,
+            patch_size=8,
+            text_insert_layer=1,
+            tap_layers=(0, 1, 2, 3),
+            z_dim=64,
+        ),
+        text=TextConfig(),
+        generator=GeneratorConfig(
+            num_layers=4,
+            num_heads=2,
+            head_dim=32,
+            text_embed_dim=64,
+            adaln_lora_dim=16,
+            tap_layers=(0, 1, 2, 3),
+            max_size=(16, 64, 64),
+            sampling_steps=10,
+        ),
+        vae=VAEConfig(base_dim=16, z_dim=8, num_res_blocks=1),
+        prediction_head=PredictionHeadConfig(num_layers=2, hidden_size=64, num_heads=4, time_embed_dim=64),
+        action_head=ActionHeadConfig(
+            num_layers=2,
+            hidden_size=64,
+            num_heads=4,
+            time_embed_dim=64,
+            action_dim=4,
+            state_dim=4,
+        ),
+        training=TrainingConfig(global_batch_size=8, epochs=1, steps=2000, precision="fp32"),
+    ),
+}
+
+
+def get_preset(name: str) -> EnfoldConfig:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None

@@ -1,0 +1,407 @@
+"""The Enfold model: predictive encoder U, prediction head F, video generator G (+ frozen VAE), action head D.
+
+`compute_losses` is one training step's forward: one encoder pass, one teacher-forced generator pass, the three
+losses, and every stop-gradient of Eq. (gradient_flow) in one place. `act` runs only U and D; `imagine` samples a
+future with G and decodes it with the VAE.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+from torch import nn
+
+from .action_head import ActionHead
+from .config import EnfoldConfig, ViewLayout
+from .encoder import PredictiveEncoder
+from .flow import FlowSchedule, add_noise, euler_sample, velocity_target
+from .generator import VideoGenerator
+from .losses import action_loss, g2r_loss, g2r_target, r2g_loss
+from .prediction_head import PredictionHead
+from .text_encoder import CachedTextEncoder, HFTextEncoder, TextFeatures, build_text_encoder
+from .vae import VideoVAE
+
+CONTROL: tuple[str, ...] = ("encoder", "action_head")
+FULL: tuple[str, ...] = ("encoder", "action_head", "prediction_head", "generator", "vae")
+WEIGHTS_NAME = "model.safetensors"
+CONFIG_NAME = "config.json"
+FORMAT_VERSION = "enfold-1"
+
+
+@dataclass
+class EnfoldBatch:
+    """One batch of training windows. Images are float in [0, 1] (or uint8), channels first.
+
+    views: name -> (B, 3, H, W), the current frame of each camera.
+    video: name -> (B, 1 + F, 3, H, W), the current frame then the strided future (F = future frames / stride);
+        or `video_latents` (B, C, latent frames, h, w) precomputed by the frozen VAE.
+    """
+
+    views: Mapping[str, torch.Tensor]
+    state: torch.Tensor  # (B, state_dim)
+    actions: torch.Tensor  # (B, horizon, action_dim)
+    instruction: list[str] | None = None
+    text: TextFeatures | None = None  # precomputed instruction features (skips the text encoder)
+    action_is_pad: torch.Tensor | None = None  # (B, horizon) True past the episode end
+    video: Mapping[str, torch.Tensor] | None = None
+    video_latents: torch.Tensor | None = None
+
+
+@dataclass
+class Losses:
+    total: torch.Tensor
+    g2r: torch.Tensor
+    r2g: torch.Tensor
+    action: torch.Tensor
+
+    def as_floats(self) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name).detach()) for f in dataclasses.fields(self)}
+
+
+def compose_canvas(views: Mapping[str, torch.Tensor], layout: tuple[ViewLayout, ...]) -> torch.Tensor:
+    """Tile the views on one canvas (..., 3, H, W), each at its place in the preset's layout."""
+    first = views[layout[0].name]
+    height = max(v.top + v.height for v in layout)
+    width = max(v.left + v.width for v in layout)
+    canvas = first.new_zeros(*first.shape[:-2], height, width)
+    for view in layout:
+        canvas[..., view.top : view.top + view.height, view.left : view.left + view.width] = views[view.name]
+    return canvas
+
+
+class Enfold(nn.Module):
+    def __init__(
+        self,
+        config: EnfoldConfig,
+        components: Iterable[str] = FULL,
+        text_encoder: HFTextEncoder | CachedTextEncoder | None = None,
+    ) -> None:
+        super().__init__()
+        self.config = config
+        self.components = tuple(c for c in FULL if c in set(components))
+        unknown = set(components) - set(FULL)
+        if unknown or not set(CONTROL) <= set(self.components):
+            raise ValueError(f"components must include {CONTROL} and be among {FULL}, got {tuple(components)}")
+        c = config
+        self.encoder = PredictiveEncoder(c.encoder, c.text.pooled_dim, c.canvas_size)
+        self.action_head = ActionHead(c.action_head, c.encoder.z_dim, c.temporal.action_horizon)
+        if "prediction_head" in self.components:
+            self.prediction_head = PredictionHead(
+                c.prediction_head, c.multi_level_dim, c.g2r_target_dim, c.encoder_grid, c.generator_grid
+            )
+        if "generator" in self.components:
+            self.generator = VideoGenerator(c.generator, c.vae.z_dim, c.text.token_dim, c.encoder.z_dim)
+            self.generator_schedule = FlowSchedule(shift=c.generator.flow_shift)
+        if "vae" in self.components:
+            self.vae = VideoVAE(c.vae)
+        self._text_encoder = text_encoder
+
+    # --- inputs ---------------------------------------------------------------------------------------------------
+
+    @property
+    def text_encoder(self) -> HFTextEncoder | CachedTextEncoder:
+        if self._text_encoder is None:
+            self._text_encoder = build_text_encoder(self.config.text, self.device)
+        return self._text_encoder
+
+    @text_encoder.setter
+    def text_encoder(self, encoder: HFTextEncoder | CachedTextEncoder) -> None:
+        self._text_encoder = encoder
+
+    @property
+    def device(self) -> torch.device:
+        return self.encoder.z_proj.weight.device
+
+    def encode_text(self, instruction: str | list[str] | None, batch_size: int) -> TextFeatures:
+        if instruction is None:
+            raise ValueError("missing instruction: Enfold is conditioned on a task instruction for every sample")
+        texts = [instruction] * batch_size if isinstance(instruction, str) else list(instruction)
+        if len(texts) != batch_size:
+            raise ValueError(f"got {len(texts)} instructions for a batch of {batch_size}")
+        return self.text_encoder.encode(texts).to(self.device)
+
+    def _check_views(self, views: Mapping[str, torch.Tensor], what: str = "views") -> None:
+        expected = self.config.view_names
+        if not isinstance(views, Mapping):
+            raise TypeError(f"{what} must map view names {list(expected)} to images, got {type(views).__name__}")
+        if set(views) != set(expected):
+            raise ValueError(
+                f"preset {self.config.name!r} takes {len(expected)} views {list(expected)}, got {len(views)}: "
+                f"{sorted(views)}"
+            )
+        for layout in self.config.views:
+            shape = tuple(views[layout.name].shape)
+            if len(shape) < 3 or shape[-3:] != (3, layout.height, layout.width):
+                raise ValueError(
+                    f"{what}[{layout.name!r}] has shape {shape}; preset {self.config.name!r} expects "
+                    f"(..., 3, {layout.height}, {layout.width})"
+                )
+
+    def _check_vector(self, tensor: torch.Tensor, dim: int, name: str, ndim: int) -> None:
+        if tensor.ndim != ndim or tensor.shape[-1] != dim:
+            raise ValueError(
+                f"{name} has shape {tuple(tensor.shape)}; preset {self.config.name!r} expects "
+                f"last dimension {dim} and {ndim} dimensions"
+            )
+
+    def _canvas(self, views: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        return compose_canvas({k: _as_float_image(v).to(self.device) for k, v in views.items()}, self.config.views)
+
+    # --- training -------------------------------------------------------------------------------------------------
+
+    def compute_losses(self, batch: EnfoldBatch, generator: torch.Generator | None = None) -> Losses:
+        """L = L_G2R + lambda_R2G L_R2G + lambda_task L_task with the gradient routes of Eq. (gradient_flow)."""
+        if not set(FULL) <= set(self.components):
+            raise RuntimeError(f"training needs all components {FULL}; this model was built with {self.components}")
+        cfg = self.config
+        self._check_views(batch.views)
+        batch_size = batch.state.shape[0]
+        self._check_vector(batch.state, cfg.action_head.state_dim, "state", 2)
+        self._check_vector(batch.actions, cfg.action_head.action_dim, "actions", 3)
+        if batch.actions.shape[:2] != (batch_size, cfg.temporal.action_horizon):
+            raise ValueError(
+                f"actions have shape {tuple(batch.actions.shape)}; expected "
+                f"({batch_size}, {cfg.temporal.action_horizon}, {cfg.action_head.action_dim})"
+            )
+        device = self.device
+        text = batch.text.to(device) if batch.text is not None else self.encode_text(batch.instruction, batch_size)
+        state, actions = batch.state.to(device).float(), batch.actions.to(device).float()
+
+        with torch.no_grad():  # frozen VAE
+            latents = self._future_latents(batch)
+        encoded = self.encoder(self._canvas(batch.views), text.pooled)
+
+        # ---- Eq. (gradient_flow): the only stop-gradients of Enfold -------------------------------------------
+        z_for_generator = encoded.z.detach()  # R2G teaches G to use z; it never shapes U
+        z_for_task = encoded.z.detach()  # the action head is a readout of z; task gradients never reach U
+        # (the G2R target is detached below: G2R trains U and F only, never G)
+
+        # G2R + R2G: one teacher-forced generator pass over the real future at noise level t
+        sigmas = self.generator_schedule.sample_training_sigmas(batch_size, device, generator)
+        noise = _randn_like(latents, generator)
+        frame_sigmas, condition_mask = self._frame_conditioning(sigmas, latents)
+        noisy = torch.where(condition_mask.bool(), latents, add_noise(latents, noise, sigmas))
+        out = self.generator(noisy, frame_sigmas, condition_mask, text.tokens, text.mask, z_for_generator)
+        num_condition_tokens = latents.shape[-2] * latents.shape[-1] // _spatial_patch(cfg)
+        target = g2r_target(out.taps, num_condition_tokens).detach()  # sg(r_t^G)
+        loss_g2r = g2r_loss(self.prediction_head(encoded.multi_level, sigmas), target, cfg.loss.smooth_l1_beta)
+        loss_r2g = r2g_loss(out.velocity[:, :, 1:], velocity_target(latents, noise)[:, :, 1:])
+
+        # task: flow matching of the action chunk from sg(z) and the state
+        schedule = self.action_head.schedule
+        action_sigmas = schedule.sample_training_sigmas(batch_size, device, generator)
+        action_noise = _randn_like(actions, generator)
+        context = self.action_head.context(z_for_task, state)
+        action_velocity = self.action_head.velocity(
+            add_noise(actions, action_noise, action_sigmas), action_sigmas, context
+        )
+        is_pad = batch.action_is_pad.to(device) if batch.action_is_pad is not None else None
+        loss_action = action_loss(action_velocity, velocity_target(actions, action_noise), is_pad)
+
+        total = loss_g2r + cfg.loss.lambda_r2g * loss_r2g + cfg.loss.lambda_task * loss_action
+        return Losses(total=total, g2r=loss_g2r, r2g=loss_r2g, action=loss_action)
+
+    def _future_latents(self, batch: EnfoldBatch) -> torch.Tensor:
+        cfg = self.config
+        expected_frames = 1 + cfg.temporal.vae_future_frames
+        if batch.video_latents is not None:
+            latents = batch.video_latents.to(self.device).float()
+            h, w = cfg.canvas_size
+            s = cfg.vae.spatial_compression
+            want = (cfg.vae.z_dim, cfg.latent_frames, h // s, w // s)
+            if tuple(latents.shape[1:]) != want:
+                raise ValueError(
+                    f"video_latents have shape {tuple(latents.shape)}; expected (B, {', '.join(map(str, want))})"
+                )
+            return latents
+        if batch.video is None:
+            raise ValueError("training needs the future clip: pass `video` (per view) or precomputed `video_latents`")
+        self._check_views(batch.video, "video")
+        frames = {v.shape[-4] for v in batch.video.values()}
+        if frames != {expected_frames}:
+            raise ValueError(
+                f"video clips have {sorted(frames)} frames; preset {cfg.name!r} expects "
+                f"{expected_frames} (current + {cfg.temporal.vae_future_frames} at stride "
+                f"{cfg.temporal.video_stride})"
+            )
+        clip = self._canvas(batch.video).transpose(1, 2)  # (B, 3, T, H, W)
+        return self.vae.encode(clip)
+
+    def _frame_conditioning(self, sigmas: torch.Tensor, latents: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-frame noise levels (the clean conditioning frame at `conditioning_sigma`) and the condition mask."""
+        batch, _, frames, h, w = latents.shape
+        is_condition = torch.zeros(frames, device=latents.device, dtype=latents.dtype)
+        is_condition[0] = 1.0
+        frame_sigmas = torch.where(
+            is_condition.bool(),
+            torch.full_like(is_condition, self.config.generator.conditioning_sigma),
+            sigmas[:, None],
+        )
+        condition_mask = is_condition.view(1, 1, frames, 1, 1).expand(batch, 1, frames, h, w)
+        return frame_sigmas, condition_mask
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad]
+
+    # --- inference ------------------------------------------------------------------------------------------------
+
+    def _observation(self, observation: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor | None, int]:
+        if not isinstance(observation, Mapping) or "views" not in observation:
+            raise ValueError("observation must be a mapping with 'views' (name -> image) and 'state'")
+        views = (
+            {k: _batched_image(v) for k, v in observation["views"].items()}
+            if isinstance(observation["views"], Mapping)
+            else observation["views"]
+        )
+        self._check_views(views, "observation['views']")
+        batch_size = next(iter(views.values())).shape[0]
+        state = observation.get("state")
+        if state is not None:
+            state = torch.as_tensor(np.asarray(state) if not torch.is_tensor(state) else state).float()
+            state = state.unsqueeze(0) if state.ndim == 1 else state
+            self._check_vector(state, self.config.action_head.state_dim, "observation['state']", 2)
+            state = state.to(self.device)
+        return self._canvas(views), state, batch_size
+
+    @torch.no_grad()
+    def act(
+        self,
+        observation: Mapping[str, Any],
+        instruction: str | list[str] | None,
+        num_steps: int | None = None,
+        noise: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """An action chunk (B, horizon, action_dim) in the model's (normalized) action space: U and D only."""
+        canvas, state, batch_size = self._observation(observation)
+        if state is None:
+            raise ValueError("observation['state'] is missing: the action head reads the proprioceptive state")
+        text = self.encode_text(instruction, batch_size)
+        z = self.encoder(canvas, text.pooled).z
+        return self.action_head.sample(z, state, num_steps, noise, generator)
+
+    @torch.no_grad()
+    def imagine(
+        self,
+        observation: Mapping[str, Any],
+        instruction: str | list[str] | None,
+        num_steps: int | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Sample p(y | c, e, z) and decode it: (B, 3, 1 + F, H, W) in [0, 1], the current frame first."""
+        if not {"generator", "vae"} <= set(self.components):
+            raise RuntimeError("imagine needs the generator and the VAE; load the full checkpoint, not the control one")
+        canvas, _, batch_size = self._observation(observation)
+        text = self.encode_text(instruction, batch_size)
+        z = self.encoder(canvas, text.pooled).z
+        condition = self.vae.encode(canvas.unsqueeze(2))  # the causal VAE encodes the first frame on its own
+        b, c, _, h, w = condition.shape
+        noise = torch.randn((b, c, self.config.latent_frames - 1, h, w), generator=generator).to(condition)
+
+        def velocity(future: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
+            clip = torch.cat([condition, future], 2)
+            frame_sigmas, mask = self._frame_conditioning(sigmas, clip)
+            return self.generator(clip, frame_sigmas, mask, text.tokens, text.mask, z).velocity[:, :, 1:]
+
+        sigmas = self.generator_schedule.inference_sigmas(
+            num_steps or self.config.generator.sampling_steps, condition.device
+        )
+        future = euler_sample(velocity, noise, sigmas)
+        return self.vae.decode(torch.cat([condition, future], 2))
+
+    # --- checkpoints ----------------------------------------------------------------------------------------------
+
+    def save_pretrained(self, directory: str | Path, components: Iterable[str] | None = None) -> Path:
+        """config.json + model.safetensors holding `components` (all built ones by default; CONTROL for export)."""
+        components = tuple(components or self.components)
+        missing = set(components) - set(self.components)
+        if missing:
+            raise ValueError(f"cannot save {sorted(missing)}: not built in this model")
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        self.config.save(directory / CONFIG_NAME)
+        state = {k: v.detach().contiguous() for k, v in self.state_dict().items() if k.split(".")[0] in components}
+        save_file(
+            state,
+            directory / WEIGHTS_NAME,
+            metadata={"format": FORMAT_VERSION, "components": json.dumps(list(components))},
+        )
+        return directory
+
+    @classmethod
+    def from_pretrained(
+        cls,
+        directory: str | Path,
+        components: Iterable[str] = FULL,
+        device: torch.device | str = "cpu",
+        text_encoder: HFTextEncoder | CachedTextEncoder | None = None,
+    ) -> Enfold:
+        """Build only `components` and load them from an Enfold checkpoint; CONTROL never builds G or the VAE."""
+        directory = Path(directory)
+        weights = directory / WEIGHTS_NAME
+        if not weights.is_file():
+            raise FileNotFoundError(f"{directory} is not an Enfold checkpoint: {WEIGHTS_NAME} is missing")
+        config = _without_pretrained_paths(EnfoldConfig.load(directory / CONFIG_NAME))
+        with torch.device(device):
+            model = cls(config, components, text_encoder=text_encoder)
+        wanted = model.state_dict()
+        with safe_open(weights, framework="pt", device=str(device)) as f:
+            available = set(f.keys())
+            saved = json.loads((f.metadata() or {}).get("components", "[]"))
+            absent = sorted(k for k in wanted if k not in available)
+            if absent:
+                raise ValueError(
+                    f"{weights} holds components {saved} and lacks {len(absent)} tensors of "
+                    f"{model.components}, e.g. {absent[:3]}"
+                )
+            state = {k: f.get_tensor(k) for k in wanted}
+        wrong = [
+            f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(v.shape)}"
+            for k, v in wanted.items()
+            if state[k].shape != v.shape
+        ]
+        if wrong:
+            raise ValueError(f"{weights} does not fit its config.json: " + "; ".join(wrong[:5]))
+        model.load_state_dict(state, strict=True)
+        return model.eval()
+
+
+def _without_pretrained_paths(config: EnfoldConfig) -> EnfoldConfig:
+    """Weights of an Enfold checkpoint come from its own file, never again from the original pretrained dirs."""
+    return config.replace(
+        encoder=dataclasses.replace(config.encoder, pretrained=None),
+        generator=dataclasses.replace(config.generator, pretrained=None),
+        vae=dataclasses.replace(config.vae, pretrained=None),
+    )
+
+
+def _spatial_patch(config: EnfoldConfig) -> int:
+    _, ph, pw = config.generator.patch_size
+    return ph * pw
+
+
+def _randn_like(x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    return torch.randn(x.shape, generator=generator, dtype=x.dtype, device="cpu").to(x.device)
+
+
+def _as_float_image(image: torch.Tensor) -> torch.Tensor:
+    return image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
+
+
+def _batched_image(image: Any) -> torch.Tensor:
+    """Accept (H, W, 3) / (3, H, W) / (B, ...) arrays or tensors, uint8 or float; return (B, 3, H, W)."""
+    tensor = torch.from_numpy(np.ascontiguousarray(image)) if isinstance(image, np.ndarray) else torch.as_tensor(image)
+    if tensor.ndim == 3:
+        tensor = tensor.unsqueeze(0)
+    if tensor.ndim == 4 and tensor.shape[-1] == 3 and tensor.shape[1] != 3:
+        tensor = tensor.permute(0, 3, 1, 2)
+    return tensor

@@ -1,0 +1,81 @@
+"""The frozen video VAE: diffusers' AutoencoderKLWan (Wan 2.1, the tokenizer of Cosmos-Predict 2.5)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from diffusers import AutoencoderKLWan
+from torch import nn
+
+from .config import VAEConfig
+
+
+def wan_vae(config: VAEConfig) -> AutoencoderKLWan:
+    kwargs = {}
+    if config.z_dim != 16:  # Wan's published latent statistics are for 16 channels; a new VAE starts neutral
+        kwargs = {"latents_mean": [0.0] * config.z_dim, "latents_std": [1.0] * config.z_dim}
+    return AutoencoderKLWan(
+        base_dim=config.base_dim,
+        z_dim=config.z_dim,
+        dim_mult=list(config.dim_mult),
+        num_res_blocks=config.num_res_blocks,
+        temperal_downsample=list(config.temporal_downsample),
+        **kwargs,
+    )
+
+
+def load_wan_vae(path: str | Path, config: VAEConfig) -> AutoencoderKLWan:
+    path = Path(path).expanduser()
+    if (path / "vae" / "config.json").is_file():
+        path = path / "vae"
+    if not (path / "config.json").is_file():
+        raise FileNotFoundError(f"VAE weights: {path} has no config.json (expected an AutoencoderKLWan directory)")
+    found = AutoencoderKLWan.load_config(path)
+    expected = {
+        "base_dim": config.base_dim,
+        "z_dim": config.z_dim,
+        "dim_mult": list(config.dim_mult),
+        "num_res_blocks": config.num_res_blocks,
+        "temperal_downsample": list(config.temporal_downsample),
+    }
+    wrong = [f"{k}={found.get(k)!r} (preset {v!r})" for k, v in expected.items() if found.get(k) != v]
+    if wrong:
+        raise ValueError(f"VAE weights at {path} do not fit the preset: " + ", ".join(wrong))
+    try:
+        return AutoencoderKLWan.from_pretrained(path)
+    except (RuntimeError, ValueError) as err:
+        raise ValueError(f"VAE weights at {path} could not be loaded: {err}") from err
+
+
+class VideoVAE(nn.Module):
+    """Pixels in [0, 1] <-> normalized latents ((mu - mean) / std, as the Cosmos-Predict 2.5 pipeline feeds them)."""
+
+    def __init__(self, config: VAEConfig, frozen: bool = True) -> None:
+        super().__init__()
+        self.config = config
+        self.frozen = frozen
+        self.model = load_wan_vae(config.pretrained, config) if config.pretrained else wan_vae(config)
+        self.register_buffer(
+            "latents_mean", torch.tensor(self.model.config.latents_mean).view(1, -1, 1, 1, 1), persistent=False
+        )
+        self.register_buffer(
+            "latents_std", torch.tensor(self.model.config.latents_std).view(1, -1, 1, 1, 1), persistent=False
+        )
+        if frozen:
+            self.requires_grad_(False)
+            self.model.eval()
+
+    def train(self, mode: bool = True) -> VideoVAE:
+        return super().train(mode and not self.frozen)
+
+    def encode(self, video: torch.Tensor) -> torch.Tensor:
+        """video: (B, 3, T, H, W) in [0, 1] -> (B, z_dim, 1 + (T - 1) / 4, H / 8, W / 8)."""
+        with torch.set_grad_enabled(not self.frozen and torch.is_grad_enabled()):
+            mean = self.model.encode(video * 2.0 - 1.0).latent_dist.mode()
+            return (mean - self.latents_mean) / self.latents_std
+
+    def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        with torch.set_grad_enabled(not self.frozen and torch.is_grad_enabled()):
+            video = self.model.decode(latents * self.latents_std + self.latents_mean).sample
+            return ((video + 1.0) / 2.0).clamp(0.0, 1.0)

@@ -1,0 +1,60 @@
+"""Shared fixtures: the tiny preset, one real (offline) text encoder per session, random batches."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from enfold import Enfold, EnfoldBatch, get_preset
+from enfold.models.text_encoder import build_text_encoder
+
+INSTRUCTIONS = ["push the puck to the goal", "open the drawer"]
+
+
+@pytest.fixture(scope="session")
+def tiny_config():
+    return get_preset("tiny")
+
+
+@pytest.fixture(scope="session")
+def text_encoder(tiny_config):
+    return build_text_encoder(tiny_config.text)
+
+
+@pytest.fixture
+def tiny_model(tiny_config, text_encoder):
+    torch.manual_seed(0)
+    return Enfold(tiny_config, text_encoder=text_encoder)
+
+
+def make_batch(config, batch_size: int = 2, seed: int = 0, with_video: bool = True) -> EnfoldBatch:
+    g = torch.Generator().manual_seed(seed)
+    views = {v.name: torch.rand(batch_size, 3, v.height, v.width, generator=g) for v in config.views}
+    frames = 1 + config.temporal.vae_future_frames
+    video = {v.name: torch.rand(batch_size, frames, 3, v.height, v.width, generator=g) for v in config.views}
+    horizon, action_dim = config.temporal.action_horizon, config.action_head.action_dim
+    is_pad = torch.zeros(batch_size, horizon, dtype=torch.bool)
+    is_pad[0, horizon - 5 :] = True
+    return EnfoldBatch(
+        views=views,
+        state=torch.randn(batch_size, config.action_head.state_dim, generator=g),
+        actions=torch.randn(batch_size, horizon, action_dim, generator=g),
+        instruction=[INSTRUCTIONS[i % 2] for i in range(batch_size)],
+        action_is_pad=is_pad,
+        video=video if with_video else None,
+    )
+
+
+@pytest.fixture
+def tiny_batch(tiny_config):
+    return make_batch(tiny_config)
+
+
+def with_latents(model: Enfold, batch: EnfoldBatch) -> EnfoldBatch:
+    """The same batch with the frozen VAE's latents and the text features precomputed (as the caches will)."""
+    with torch.no_grad():
+        latents = model._future_latents(batch)
+    text = model.encode_text(batch.instruction, batch.state.shape[0])
+    return dataclasses.replace(batch, video=None, video_latents=latents, text=text)

@@ -1,0 +1,83 @@
+"""Eq. (gradient_flow): each loss reaches exactly the parameters the paper routes it to."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import enfold.models.enfold as enfold_module
+
+
+def _grad_norms(module: torch.nn.Module) -> float:
+    total = 0.0
+    for p in module.parameters():
+        if p.grad is not None:
+            total += float(p.grad.abs().sum())
+    return total
+
+
+def _components(model):
+    return {
+        "encoder": model.encoder,
+        "prediction_head": model.prediction_head,
+        "generator": model.generator,
+        "action_head": model.action_head,
+        "vae": model.vae,
+    }
+
+
+@pytest.mark.parametrize(
+    ("loss_name", "reached"),
+    [
+        ("r2g", {"generator"}),
+        ("g2r", {"encoder", "prediction_head"}),
+        ("action", {"action_head"}),
+    ],
+)
+def test_each_loss_reaches_only_its_route(tiny_model, tiny_batch, loss_name, reached):
+    losses = tiny_model.compute_losses(tiny_batch, generator=torch.Generator().manual_seed(0))
+    getattr(losses, loss_name).backward()
+    for name, module in _components(tiny_model).items():
+        norm = _grad_norms(module)
+        if name in reached:
+            assert norm > 0, f"{loss_name} must train {name}"
+        else:
+            assert norm == 0, f"{loss_name} leaked gradient into {name} (|grad| = {norm})"
+
+
+def test_total_loss_never_reaches_frozen_parts(tiny_model, tiny_batch, text_encoder):
+    tiny_model.compute_losses(tiny_batch).total.backward()
+    assert all(p.grad is None for p in tiny_model.vae.parameters())
+    assert all(not p.requires_grad for p in tiny_model.vae.parameters())
+    assert all(p.grad is None for p in text_encoder.parameters())
+    # every trainable component did receive gradient from the total
+    for name in ("encoder", "prediction_head", "generator", "action_head"):
+        assert _grad_norms(getattr(tiny_model, name)) > 0, name
+
+
+def test_one_generator_forward_per_step_and_detached_target(tiny_model, tiny_batch, monkeypatch):
+    calls = {"generator": 0, "first_block": 0}
+    tiny_model.generator.register_forward_hook(lambda *_: calls.__setitem__("generator", calls["generator"] + 1))
+    tiny_model.generator.transformer.transformer_blocks[0].register_forward_hook(
+        lambda *_: calls.__setitem__("first_block", calls["first_block"] + 1)
+    )
+    seen = {}
+    original = enfold_module.g2r_loss
+
+    def spy(prediction, target, beta):
+        seen["prediction"], seen["target"] = prediction, target
+        return original(prediction, target, beta)
+
+    monkeypatch.setattr(enfold_module, "g2r_loss", spy)
+    losses = tiny_model.compute_losses(tiny_batch)
+    assert calls == {"generator": 1, "first_block": 1}
+    assert seen["target"].grad_fn is None and not seen["target"].requires_grad
+    assert seen["prediction"].grad_fn is not None
+    config = tiny_model.config
+    t, h, w = config.generator_grid
+    assert seen["target"].shape == (2, t * h * w, config.g2r_target_dim)
+    # target is LayerNormed without affine: zero mean, unit variance per token
+    assert seen["target"].mean(-1).abs().max() < 1e-4
+    assert (seen["target"].var(-1, unbiased=False) - 1).abs().max() < 1e-2
+    losses.total.backward()
+    assert calls["generator"] == 1  # backward does not re-run the generator

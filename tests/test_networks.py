@@ -1,0 +1,122 @@
+"""Each network against a reference: the generator's written-out forward against diffusers' own, the action head's
+cached context against one masked pass, the encoder's text insertion and taps."""
+
+from __future__ import annotations
+
+import types
+
+import torch
+import torch.nn.functional as F
+from diffusers.models.transformers import transformer_cosmos
+
+from enfold.models.action_head import ActionHead
+from enfold.models.config import ActionHeadConfig
+from enfold.models.layers import apply_rope
+
+
+def test_generator_forward_matches_diffusers(tiny_model, monkeypatch):
+    # diffusers resizes the padding mask with torchvision; give its module a nearest-neighbour stand-in
+    fake = types.SimpleNamespace(
+        functional=types.SimpleNamespace(resize=lambda x, size, interpolation: F.interpolate(x, size, mode="nearest")),
+        InterpolationMode=types.SimpleNamespace(NEAREST="nearest"),
+    )
+    monkeypatch.setattr(transformer_cosmos, "transforms", fake, raising=False)
+    gen = tiny_model.generator.eval()
+    torch.manual_seed(0)
+    b, c, t, h, w = 2, tiny_model.config.vae.z_dim, 3, 8, 16
+    latents = torch.randn(b, c, t, h, w)
+    frame_sigmas = torch.tensor([[1e-4, 0.7, 0.7], [1e-4, 0.2, 0.2]])
+    condition = torch.zeros(b, 1, t, h, w)
+    condition[:, :, 0] = 1
+    text = torch.randn(b, 5, tiny_model.config.text.token_dim)
+    text_mask = torch.tensor([[True] * 5, [True] * 3 + [False] * 2])
+    ours = gen(latents, frame_sigmas, condition, text, text_mask, z=torch.zeros(b, 0, tiny_model.config.encoder.z_dim))
+    theirs = gen.transformer(
+        hidden_states=latents,
+        timestep=frame_sigmas.view(b, 1, t, 1, 1),
+        encoder_hidden_states=text,
+        attention_mask=text_mask,
+        condition_mask=condition,
+        padding_mask=torch.zeros(1, 1, 64, 128),
+        return_dict=False,
+    )[0]
+    assert torch.allclose(ours.velocity, theirs, atol=1e-5)
+    assert len(ours.taps) == len(tiny_model.config.generator.tap_layers)
+    # z tokens do change the generator's output (R2G conditioning is live)
+    z = torch.randn(b, 4, tiny_model.config.encoder.z_dim)
+    assert not torch.allclose(gen(latents, frame_sigmas, condition, text, text_mask, z).velocity, ours.velocity)
+
+
+def test_action_head_cached_context_equals_one_masked_pass():
+    torch.manual_seed(0)
+    head = ActionHead(
+        ActionHeadConfig(num_layers=2, hidden_size=32, num_heads=4, time_embed_dim=16, action_dim=3, state_dim=2),
+        z_dim=8,
+        horizon=6,
+    ).eval()
+    z, state = torch.randn(2, 5, 8), torch.randn(2, 2)
+    noisy, sigmas = torch.randn(2, 6, 3), torch.tensor([0.9, 0.3])
+    cached = head.velocity(noisy, sigmas, head.context(z, state))
+
+    # reference: the whole sequence at once, prefix tokens blind to the suffix
+    x = torch.cat(
+        [
+            head.z_proj(z),
+            head.state_proj(state).unsqueeze(1),
+            head.time_embed(sigmas).unsqueeze(1),
+            head.action_in(noisy),
+        ],
+        dim=1,
+    )
+    n_prefix, n = 6, x.shape[1]
+    allowed = torch.ones(n, n, dtype=torch.bool)
+    allowed[:n_prefix, n_prefix:] = False
+    cos, sin = head._rope(0, n, x.device)
+    for block in head.blocks:
+        bsz, length, d = x.shape
+        q, k, v = block.qkv(block.norm1(x)).view(bsz, length, 3, block.num_heads, -1).permute(2, 0, 3, 1, 4)
+        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        attn = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
+        x = x + block.proj(attn.transpose(1, 2).reshape(bsz, length, d))
+        x = x + block.mlp(block.norm2(x))
+    reference = head.action_out(head.norm_out(x[:, n_prefix + 1 :]))
+    assert torch.allclose(cached, reference, atol=1e-5)
+
+
+def test_sampling_computes_the_context_once_per_chunk():
+    head = ActionHead(
+        ActionHeadConfig(
+            num_layers=1, hidden_size=16, num_heads=2, time_embed_dim=8, action_dim=2, state_dim=2, sampling_steps=10
+        ),
+        z_dim=4,
+        horizon=5,
+    )
+    calls = {"z_proj": 0, "action_in": 0}
+    head.z_proj.register_forward_hook(lambda *_: calls.__setitem__("z_proj", calls["z_proj"] + 1))
+    head.action_in.register_forward_hook(lambda *_: calls.__setitem__("action_in", calls["action_in"] + 1))
+    chunk = head.sample(torch.randn(1, 3, 4), torch.randn(1, 2))
+    assert chunk.shape == (1, 5, 2)
+    assert calls == {"z_proj": 1, "action_in": 10}
+
+
+def test_encoder_inserts_text_and_taps_every_level(tiny_model, text_encoder):
+    config = tiny_model.config
+    encoder = tiny_model.encoder.eval()
+    n = config.encoder_grid[0] * config.encoder_grid[1]
+    outputs: list[torch.Tensor] = []
+    for layer in encoder.vit.model.layer:
+        layer.register_forward_hook(lambda _m, _i, out: outputs.append(out[:, -n:]))
+    canvas = torch.rand(1, 3, *config.canvas_size)
+    feats = text_encoder.encode(["open the drawer", "close the window"])
+    a = encoder(canvas, feats.pooled[:1])
+    per_block_a, outputs[:] = list(outputs), []
+    b = encoder(canvas, feats.pooled[1:])
+    assert a.z.shape == (1, n, config.encoder.z_dim)
+    assert a.multi_level.shape == (1, n, config.multi_level_dim)
+    # blocks before the insertion layer are blind to the instruction, blocks from it on are not
+    for index, (out_a, out_b) in enumerate(zip(per_block_a, outputs, strict=True)):
+        assert torch.equal(out_a, out_b) == (index < config.encoder.text_insert_layer), f"block {index}"
+    # the multi-level tokens are the LayerNormed concatenation of the tapped blocks' patch tokens
+    taps = torch.cat([per_block_a[i] for i in config.encoder.tap_layers], dim=-1)
+    assert torch.allclose(a.multi_level, encoder.multi_level_norm(taps))
+    assert not torch.allclose(a.z, b.z)
