@@ -58,3 +58,14 @@ def with_latents(model: Enfold, batch: EnfoldBatch) -> EnfoldBatch:
         latents = model._future_latents(batch)
     text = model.encode_text(batch.instruction, batch.state.shape[0])
     return dataclasses.replace(batch, video=None, video_latents=latents, text=text)
+
+
+class CallCounter:
+    """Counts the forward calls of a module (hooks run again when a checkpointed region is recomputed)."""
+
+    def __init__(self, module: torch.nn.Module) -> None:
+        self.count = 0
+        module.register_forward_hook(self._hook)
+
+    def _hook(self, *_args) -> None:
+        self.count += 1

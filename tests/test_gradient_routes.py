@@ -6,6 +6,7 @@ import pytest
 import torch
 
 import enfold.models.enfold as enfold_module
+from conftest import CallCounter
 
 
 def _grad_norms(module: torch.nn.Module) -> float:
@@ -56,11 +57,8 @@ def test_total_loss_never_reaches_frozen_parts(tiny_model, tiny_batch, text_enco
 
 
 def test_one_generator_forward_per_step_and_detached_target(tiny_model, tiny_batch, monkeypatch):
-    calls = {"generator": 0, "first_block": 0}
-    tiny_model.generator.register_forward_hook(lambda *_: calls.__setitem__("generator", calls["generator"] + 1))
-    tiny_model.generator.transformer.transformer_blocks[0].register_forward_hook(
-        lambda *_: calls.__setitem__("first_block", calls["first_block"] + 1)
-    )
+    generator_calls = CallCounter(tiny_model.generator)
+    block_calls = CallCounter(tiny_model.generator.transformer.transformer_blocks[0])
     seen = {}
     original = enfold_module.g2r_loss
 
@@ -70,7 +68,7 @@ def test_one_generator_forward_per_step_and_detached_target(tiny_model, tiny_bat
 
     monkeypatch.setattr(enfold_module, "g2r_loss", spy)
     losses = tiny_model.compute_losses(tiny_batch)
-    assert calls == {"generator": 1, "first_block": 1}
+    assert (generator_calls.count, block_calls.count) == (1, 1)
     assert seen["target"].grad_fn is None and not seen["target"].requires_grad
     assert seen["prediction"].grad_fn is not None
     config = tiny_model.config
@@ -80,4 +78,4 @@ def test_one_generator_forward_per_step_and_detached_target(tiny_model, tiny_bat
     assert seen["target"].mean(-1).abs().max() < 1e-4
     assert (seen["target"].var(-1, unbiased=False) - 1).abs().max() < 1e-2
     losses.total.backward()
-    assert calls["generator"] == 1  # backward does not re-run the generator
+    assert generator_calls.count == 1  # backward does not re-run the generator

@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 from diffusers.models.transformers import transformer_cosmos
 
+from conftest import CallCounter
 from enfold.models.action_head import ActionHead
 from enfold.models.config import ActionHeadConfig
 from enfold.models.layers import apply_rope
@@ -91,12 +92,10 @@ def test_sampling_computes_the_context_once_per_chunk():
         z_dim=4,
         horizon=5,
     )
-    calls = {"z_proj": 0, "action_in": 0}
-    head.z_proj.register_forward_hook(lambda *_: calls.__setitem__("z_proj", calls["z_proj"] + 1))
-    head.action_in.register_forward_hook(lambda *_: calls.__setitem__("action_in", calls["action_in"] + 1))
+    context_calls, step_calls = CallCounter(head.z_proj), CallCounter(head.action_in)
     chunk = head.sample(torch.randn(1, 3, 4), torch.randn(1, 2))
     assert chunk.shape == (1, 5, 2)
-    assert calls == {"z_proj": 1, "action_in": 10}
+    assert (context_calls.count, step_calls.count) == (1, 10)
 
 
 def test_encoder_inserts_text_and_taps_every_level(tiny_model, text_encoder):

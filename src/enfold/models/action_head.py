@@ -49,7 +49,8 @@ class ActionHead(nn.Module):
 
     def velocity(self, noisy_actions: torch.Tensor, sigmas: torch.Tensor, context: Context) -> torch.Tensor:
         """noisy_actions: (B, H, A); sigmas: (B,) -> predicted velocity (B, H, A)."""
-        x = torch.cat([self.time_embed(sigmas).unsqueeze(1), self.action_in(noisy_actions)], dim=1)
+        x = self.action_in(noisy_actions.to(self.action_in.weight.dtype))
+        x = torch.cat([self.time_embed(sigmas).unsqueeze(1).to(x.dtype), x], dim=1)
         cos, sin = self._rope(context[0][0].shape[2], x.shape[1], x.device)
         for block, kv in zip(self.blocks, context, strict=True):
             x, _ = block(x, cos, sin, context=kv)
@@ -68,6 +69,6 @@ class ActionHead(nn.Module):
         context = self.context(z, state)
         if noise is None:
             shape = (z.shape[0], self.horizon, self.config.action_dim)
-            noise = torch.randn(shape, generator=generator, device="cpu").to(z.device, z.dtype)
+            noise = torch.randn(shape, generator=generator, device="cpu").to(z.device)  # integrate in float32
         sigmas = self.schedule.inference_sigmas(num_steps or self.config.sampling_steps, z.device)
-        return euler_sample(lambda x, s: self.velocity(x, s, context), noise, sigmas)
+        return euler_sample(lambda x, s: self.velocity(x, s, context).float(), noise.float(), sigmas)

@@ -249,6 +249,13 @@ class Enfold(nn.Module):
         condition_mask = is_condition.view(1, 1, frames, 1, 1).expand(batch, 1, frames, h, w)
         return frame_sigmas, condition_mask
 
+    def enable_gradient_checkpointing(self, encoder: bool = True, generator: bool = True) -> None:
+        """Recompute block activations in backward (the libraries' own mechanisms): memory for compute."""
+        if encoder:
+            self.encoder.vit.activation_checkpointing_enable()
+        if generator and "generator" in self.components:
+            self.generator.transformer.enable_gradient_checkpointing()
+
     def trainable_parameters(self) -> list[nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad]
 

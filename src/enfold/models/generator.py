@@ -133,7 +133,8 @@ class VideoGenerator(nn.Module):
         p_t, p_h, p_w = tf.config.patch_size
 
         # 1. condition mask and padding mask as extra input channels
-        hidden = torch.cat([latents, condition_mask.to(latents.dtype)], dim=1)
+        dtype = tf.proj_out.weight.dtype
+        hidden = torch.cat([latents.to(dtype), condition_mask.to(dtype)], dim=1)
         padding = latent_padding_mask(padding_mask, batch, (height, width), hidden)
         hidden = torch.cat([hidden, padding.unsqueeze(2).expand(-1, -1, frames, -1, -1)], dim=1)
 

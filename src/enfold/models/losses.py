@@ -17,6 +17,8 @@ def g2r_target(taps: list[torch.Tensor], num_condition_tokens: int) -> torch.Ten
 
 def g2r_loss(prediction: torch.Tensor, target: torch.Tensor, beta: float = 1.0) -> torch.Tensor:
     """Eq. (g2r): SmoothL1(F(z, gamma(t)), sg(r_t^G)); the caller passes an already detached target."""
+    if prediction.shape != target.shape:
+        raise ValueError(f"G2R prediction {tuple(prediction.shape)} does not match target {tuple(target.shape)}")
     return F.smooth_l1_loss(prediction.float(), target.float(), beta=beta)
 
 

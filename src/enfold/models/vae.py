@@ -72,10 +72,10 @@ class VideoVAE(nn.Module):
     def encode(self, video: torch.Tensor) -> torch.Tensor:
         """video: (B, 3, T, H, W) in [0, 1] -> (B, z_dim, 1 + (T - 1) / 4, H / 8, W / 8)."""
         with torch.set_grad_enabled(not self.frozen and torch.is_grad_enabled()):
-            mean = self.model.encode(video * 2.0 - 1.0).latent_dist.mode()
-            return (mean - self.latents_mean) / self.latents_std
+            mean = self.model.encode((video * 2.0 - 1.0).to(self.model.dtype)).latent_dist.mode().float()
+            return (mean - self.latents_mean) / self.latents_std  # float32 whatever the VAE's dtype
 
     def decode(self, latents: torch.Tensor) -> torch.Tensor:
         with torch.set_grad_enabled(not self.frozen and torch.is_grad_enabled()):
-            video = self.model.decode(latents * self.latents_std + self.latents_mean).sample
-            return ((video + 1.0) / 2.0).clamp(0.0, 1.0)
+            video = self.model.decode((latents.float() * self.latents_std + self.latents_mean).to(self.model.dtype))
+            return ((video.sample.float() + 1.0) / 2.0).clamp(0.0, 1.0)
