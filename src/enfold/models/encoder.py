@@ -15,6 +15,7 @@ from torch import nn
 from transformers import DINOv3ViTConfig, DINOv3ViTModel
 
 from .config import EncoderConfig
+from .pretrained import load_checked
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -54,22 +55,8 @@ def dinov3_config(config: EncoderConfig) -> DINOv3ViTConfig:
 
 
 def load_dinov3(path: str | Path, config: EncoderConfig) -> DINOv3ViTModel:
-    """Load a local DINOv3 checkpoint after checking that its architecture is the preset's."""
-    path = Path(path).expanduser()
-    if not (path / "config.json").is_file():
-        raise FileNotFoundError(f"encoder weights: {path} has no config.json (expected a DINOv3ViTModel directory)")
-    found = DINOv3ViTConfig.from_pretrained(path)
-    wrong = [
-        f"{hf}={getattr(found, hf)!r} (preset {ours}={getattr(config, ours)!r})"
-        for hf, ours in _CHECKED_FIELDS.items()
-        if getattr(found, hf) != getattr(config, ours)
-    ]
-    if wrong:
-        raise ValueError(f"encoder weights at {path} do not fit the preset: " + ", ".join(wrong))
-    try:
-        return DINOv3ViTModel.from_pretrained(path, attn_implementation="sdpa")
-    except (RuntimeError, ValueError) as err:
-        raise ValueError(f"encoder weights at {path} could not be loaded: {err}") from err
+    expected = {hf: getattr(config, ours) for hf, ours in _CHECKED_FIELDS.items()}
+    return load_checked(DINOv3ViTModel, path, what="encoder", expected=expected, attn_implementation="sdpa")
 
 
 class PredictiveEncoder(nn.Module):

@@ -18,6 +18,7 @@ from diffusers import CosmosTransformer3DModel
 from torch import nn
 
 from .config import GeneratorConfig
+from .pretrained import load_checked
 
 logger = logging.getLogger(__name__)
 
@@ -49,39 +50,23 @@ def cosmos_kwargs(config: GeneratorConfig, latent_channels: int, text_token_dim:
     }
 
 
-def load_cosmos(path: str | Path, expected: dict) -> CosmosTransformer3DModel:
-    path = Path(path).expanduser()
-    if (path / "transformer" / "config.json").is_file():
-        path = path / "transformer"
-    if not (path / "config.json").is_file():
-        raise FileNotFoundError(f"generator weights: {path} has no config.json (expected a CosmosTransformer3DModel)")
-    found = CosmosTransformer3DModel.load_config(path)
-    checked = (
-        "in_channels",
-        "out_channels",
-        "num_attention_heads",
-        "attention_head_dim",
-        "num_layers",
-        "text_embed_dim",
-        "patch_size",
-        "crossattn_proj_in_channels",
-        "use_crossattn_projection",
-    )
-    wrong = [
-        f"{k}={found.get(k)!r} (preset {expected[k]!r})"
-        for k in checked
-        if _as_list(found.get(k)) != _as_list(expected[k])
-    ]
-    if wrong:
-        raise ValueError(f"generator weights at {path} do not fit the preset: " + ", ".join(wrong))
-    try:
-        return CosmosTransformer3DModel.from_pretrained(path)
-    except (RuntimeError, ValueError) as err:
-        raise ValueError(f"generator weights at {path} could not be loaded: {err}") from err
+# config fields of a Cosmos checkpoint that must agree with the preset
+_CHECKED_FIELDS = (
+    "in_channels",
+    "out_channels",
+    "num_attention_heads",
+    "attention_head_dim",
+    "num_layers",
+    "text_embed_dim",
+    "patch_size",
+    "use_crossattn_projection",
+    "crossattn_proj_in_channels",
+)
 
 
-def _as_list(value):
-    return list(value) if isinstance(value, (list, tuple)) else value
+def load_cosmos(path: str | Path, kwargs: dict) -> CosmosTransformer3DModel:
+    expected = {k: kwargs[k] for k in _CHECKED_FIELDS}
+    return load_checked(CosmosTransformer3DModel, path, what="generator", expected=expected, subfolder="transformer")
 
 
 def latent_padding_mask(

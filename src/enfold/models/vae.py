@@ -9,6 +9,7 @@ from diffusers import AutoencoderKLWan
 from torch import nn
 
 from .config import VAEConfig
+from .pretrained import load_checked
 
 
 def wan_vae(config: VAEConfig) -> AutoencoderKLWan:
@@ -26,12 +27,6 @@ def wan_vae(config: VAEConfig) -> AutoencoderKLWan:
 
 
 def load_wan_vae(path: str | Path, config: VAEConfig) -> AutoencoderKLWan:
-    path = Path(path).expanduser()
-    if (path / "vae" / "config.json").is_file():
-        path = path / "vae"
-    if not (path / "config.json").is_file():
-        raise FileNotFoundError(f"VAE weights: {path} has no config.json (expected an AutoencoderKLWan directory)")
-    found = AutoencoderKLWan.load_config(path)
     expected = {
         "base_dim": config.base_dim,
         "z_dim": config.z_dim,
@@ -39,13 +34,7 @@ def load_wan_vae(path: str | Path, config: VAEConfig) -> AutoencoderKLWan:
         "num_res_blocks": config.num_res_blocks,
         "temperal_downsample": list(config.temporal_downsample),
     }
-    wrong = [f"{k}={found.get(k)!r} (preset {v!r})" for k, v in expected.items() if found.get(k) != v]
-    if wrong:
-        raise ValueError(f"VAE weights at {path} do not fit the preset: " + ", ".join(wrong))
-    try:
-        return AutoencoderKLWan.from_pretrained(path)
-    except (RuntimeError, ValueError) as err:
-        raise ValueError(f"VAE weights at {path} could not be loaded: {err}") from err
+    return load_checked(AutoencoderKLWan, path, what="VAE", expected=expected, subfolder="vae")
 
 
 class VideoVAE(nn.Module):
