@@ -154,7 +154,7 @@ class Enfold(nn.Module):
             )
 
     def _canvas(self, views: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        return compose_canvas({k: _as_float_image(v).to(self.device) for k, v in views.items()}, self.config.views)
+        return compose_canvas({k: _as_float_image(v.to(self.device)) for k, v in views.items()}, self.config.views)
 
     # --- training -------------------------------------------------------------------------------------------------
 
