@@ -69,3 +69,44 @@ class CallCounter:
 
     def _hook(self, *_args) -> None:
         self.count += 1
+
+
+def synthetic_episode(length: int, seed: int, image_size: tuple[int, int] = (64, 64)) -> dict:
+    """Frames whose brightness encodes the frame index (so a wrong decoded frame is visible), random state/action."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    ramp = np.linspace(16, 239, length).astype(np.uint8)
+    scene = np.broadcast_to(ramp[:, None, None, None], (length, *image_size, 3)).copy()
+    scene[..., 1] = (seed * 37) % 200  # a per-episode colour
+    gripper = scene.copy()
+    gripper[:, : image_size[0] // 2] = 255 - gripper[:, : image_size[0] // 2]
+    return {
+        "observation.images.scene": scene,
+        "observation.images.gripper": gripper,
+        "observation.state": rng.normal(size=(length, 4)).astype(np.float32),
+        "action": rng.normal(size=(length, 4)).astype(np.float32),
+    }
+
+
+TINY_FEATURES = {
+    "observation.images.scene": {"dtype": "video", "shape": [64, 64, 3]},
+    "observation.images.gripper": {"dtype": "video", "shape": [64, 64, 3]},
+    "observation.state": {"dtype": "float32", "shape": [4], "names": ["x", "y", "z", "gripper"]},
+    "action": {"dtype": "float32", "shape": [4], "names": ["dx", "dy", "dz", "grip"]},
+}
+
+
+def write_synthetic_dataset(root, lengths=(40, 45, 50), features=None, vcodec="h264"):
+    from enfold.data.lerobot import LeRobotWriter
+
+    features = features or TINY_FEATURES
+    episodes = []
+    with LeRobotWriter(root, fps=20, features=features, robot_type="sawyer", vcodec=vcodec) as writer:
+        for i, length in enumerate(lengths):
+            episode = synthetic_episode(length, seed=i)
+            episode = {k: v for k, v in episode.items() if k in features}
+            episodes.append(episode)
+            writer.add_episode(episode, INSTRUCTIONS[i % 2])
+        writer.finalize()
+    return episodes

@@ -140,6 +140,19 @@ class TemporalConfig:
 
 
 @dataclass(frozen=True)
+class DataConfig:
+    """Which dataset features feed the model, and how states/actions are normalized."""
+
+    state_key: str = "observation.state"
+    action_key: str = "action"
+    image_key_prefix: str = "observation.images."  # view `v` reads the feature image_key_prefix + v
+    normalization: str = "mean_std"  # or "quantile" (q01/q99 to [-1, 1])
+
+    def image_key(self, view: str) -> str:
+        return self.image_key_prefix + view
+
+
+@dataclass(frozen=True)
 class LossConfig:
     lambda_r2g: float = 1.0
     lambda_task: float = 1.0
@@ -169,6 +182,7 @@ class EnfoldConfig:
     prediction_head: PredictionHeadConfig = field(default_factory=PredictionHeadConfig)
     action_head: ActionHeadConfig = field(default_factory=ActionHeadConfig)
     temporal: TemporalConfig = field(default_factory=TemporalConfig)
+    data: DataConfig = field(default_factory=DataConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
 
@@ -271,6 +285,7 @@ _NESTED: dict[tuple[str, str], type] = {
     ("EnfoldConfig", "prediction_head"): PredictionHeadConfig,
     ("EnfoldConfig", "action_head"): ActionHeadConfig,
     ("EnfoldConfig", "temporal"): TemporalConfig,
+    ("EnfoldConfig", "data"): DataConfig,
     ("EnfoldConfig", "loss"): LossConfig,
     ("EnfoldConfig", "training"): TrainingConfig,
 }
@@ -307,6 +322,8 @@ def _validate(config: EnfoldConfig) -> None:
             f"{name}: {t.vae_future_frames} future VAE frames not divisible by the VAE's temporal compression "
             f"{config.vae.temporal_compression}"
         )
+    if config.data.normalization not in ("mean_std", "quantile"):
+        raise ValueError(f"{name}: data.normalization must be 'mean_std' or 'quantile'")
     if not 0 < t.replan_steps <= t.action_horizon:
         raise ValueError(f"{name}: replan_steps must be in 1..{t.action_horizon}")
     if enc.hidden_size % enc.num_heads:

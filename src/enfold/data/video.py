@@ -1,0 +1,144 @@
+"""MP4 encoding and timestamp-seeking decoding with PyAV (FFmpeg).
+
+Episodes are appended one after another to one file per camera; a reader seeks to the keyframe before the first
+timestamp a sample needs and decodes forward only to the last one, never the whole file.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import numpy as np
+
+# LeRobot's own encoder settings: a keyframe every 2 frames keeps seeking cheap; crf 30 keeps files small.
+DEFAULT_VCODEC = "h264"
+ENCODER_NAMES = {"h264": "libx264", "av1": "libsvtav1", "libx264": "libx264", "libsvtav1": "libsvtav1"}
+CODEC_TAGS = {"libx264": "h264", "libsvtav1": "av1"}
+
+
+def codec_tag(vcodec: str) -> str:
+    """The codec name LeRobot records in info.json ("h264", "av1") for an encoder choice."""
+    return CODEC_TAGS[ENCODER_NAMES[vcodec]]
+
+
+class VideoDecodeError(RuntimeError):
+    """A video file that cannot be opened or does not hold the frames its metadata promises."""
+
+
+class VideoEncoder:
+    """Appends RGB uint8 frames to an mp4 at a fixed fps; `frames_written / fps` is the next episode's offset."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        fps: int,
+        height: int,
+        width: int,
+        vcodec: str = DEFAULT_VCODEC,
+        crf: int = 30,
+        gop: int = 2,
+    ) -> None:
+        if vcodec not in ENCODER_NAMES:
+            raise ValueError(f"unknown video codec {vcodec!r}; choose one of {sorted(ENCODER_NAMES)}")
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.fps = fps
+        self.encoder = ENCODER_NAMES[vcodec]
+        self.container = av.open(str(self.path), mode="w")
+        options = {"crf": str(crf), "g": str(gop)}
+        if self.encoder == "libsvtav1":
+            options["preset"] = "12"
+        self.stream = self.container.add_stream(self.encoder, rate=fps, options=options)
+        self.stream.width, self.stream.height = width, height
+        self.stream.pix_fmt = "yuv420p"
+        self.stream.time_base = Fraction(1, fps)
+        self.frames_written = 0
+
+    def write(self, frames: np.ndarray) -> None:
+        """frames: (T, H, W, 3) uint8."""
+        for image in frames:
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(image), format="rgb24")
+            frame.pts = self.frames_written
+            self.frames_written += 1
+            for packet in self.stream.encode(frame):
+                self.container.mux(packet)
+
+    def close(self) -> None:
+        for packet in self.stream.encode():
+            self.container.mux(packet)
+        self.container.close()
+
+    def size_in_mb(self) -> float:
+        return self.path.stat().st_size / 2**20 if self.path.exists() else 0.0
+
+
+class VideoReader:
+    """Decode the frames nearest to given timestamps (seconds) of one file."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        try:
+            self.container = av.open(str(self.path))
+            self.stream = self.container.streams.video[0]
+        except (av.error.FFmpegError, IndexError, OSError) as err:
+            raise VideoDecodeError(f"cannot open video {self.path}: {err}") from err
+        self.stream.thread_type = "AUTO"
+        rate = self.stream.average_rate or self.stream.guessed_rate
+        self.frame_period = 1.0 / float(rate) if rate else None
+
+    def frames_at(self, timestamps: np.ndarray, tolerance_s: float | None = None) -> np.ndarray:
+        """(len(timestamps), H, W, 3) uint8, each the decoded frame closest in time to the request."""
+        timestamps = np.asarray(timestamps, dtype=np.float64)
+        tolerance = tolerance_s if tolerance_s is not None else 0.5 * (self.frame_period or 0.04) + 1e-4
+        first, last = float(timestamps.min()), float(timestamps.max())
+        time_base = float(self.stream.time_base)
+        try:
+            self.container.seek(int(first / time_base), stream=self.stream, backward=True, any_frame=False)
+            times, images = [], []
+            for frame in self.container.decode(self.stream):
+                if frame.pts is None:
+                    continue
+                t = frame.pts * time_base
+                if t >= first - tolerance:
+                    times.append(t)
+                    images.append(frame.to_ndarray(format="rgb24"))
+                if t >= last - 1e-9:
+                    break
+        except av.error.FFmpegError as err:
+            raise VideoDecodeError(f"cannot decode {self.path} near t={first:.3f}s: {err}") from err
+        if not times:
+            raise VideoDecodeError(f"{self.path} has no frame near t={first:.3f}s")
+        times_arr = np.asarray(times)
+        nearest = np.abs(times_arr[None, :] - timestamps[:, None]).argmin(axis=1)
+        gaps = np.abs(times_arr[nearest] - timestamps)
+        if gaps.max() > tolerance:
+            bad = int(gaps.argmax())
+            raise VideoDecodeError(
+                f"{self.path}: no frame within {tolerance:.4f}s of t={timestamps[bad]:.4f}s "
+                f"(closest {times_arr[nearest[bad]]:.4f}s); the episode metadata and the video disagree"
+            )
+        return np.stack([images[i] for i in nearest])
+
+    def close(self) -> None:
+        self.container.close()
+
+
+class VideoReaderPool:
+    """Keeps the most recently used files open (one pool per data-loader worker)."""
+
+    def __init__(self, max_open: int = 16) -> None:
+        self.max_open = max_open
+        self.readers: OrderedDict[Path, VideoReader] = OrderedDict()
+
+    def get(self, path: Path) -> VideoReader:
+        reader = self.readers.pop(path, None) or VideoReader(path)
+        self.readers[path] = reader
+        while len(self.readers) > self.max_open:
+            self.readers.popitem(last=False)[1].close()
+        return reader
+
+    def __getstate__(self) -> dict:
+        return {"max_open": self.max_open, "readers": OrderedDict()}  # open files do not cross process boundaries

@@ -1,0 +1,185 @@
+"""Enfold training windows over a LeRobot dataset.
+
+One window at frame t of an episode: the current frame of every view, the instruction, the state at t, the action
+chunk a[t : t + H] (indices past the episode end repeat its last action and are flagged in `action_is_pad`), and the
+generator's clip [t, t + s, ..., t + F*s] (F = future frames / stride; past the end the last frame repeats).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..models.config import EnfoldConfig
+from ..models.enfold import EnfoldBatch
+from .lerobot import DatasetError, LeRobotDataset
+from .stats import Normalizer
+
+
+@dataclass(frozen=True)
+class WindowIndices:
+    """Frame indices of one window inside its episode."""
+
+    actions: np.ndarray  # (H,) clamped to the episode
+    action_is_pad: np.ndarray  # (H,) bool
+    clip: np.ndarray  # (1 + F,) current frame first, clamped to the episode
+
+
+def window_indices(t: int, episode_length: int, action_horizon: int, future_frames: int, stride: int) -> WindowIndices:
+    steps = t + np.arange(action_horizon)
+    clip = t + stride * np.arange(1 + future_frames // stride)
+    last = episode_length - 1
+    return WindowIndices(np.minimum(steps, last), steps > last, np.minimum(clip, last))
+
+
+def check_dataset_fits(dataset: LeRobotDataset, config: EnfoldConfig) -> None:
+    """Clear errors for a dataset that lacks what the preset reads, or has other dimensions."""
+    data = config.data
+    needed = {data.state_key: config.action_head.state_dim, data.action_key: config.action_head.action_dim}
+    for view in config.view_names:
+        needed[data.image_key(view)] = None
+    missing = [k for k in needed if k not in dataset.features]
+    if missing:
+        raise DatasetError(
+            f"{dataset.root}: preset {config.name!r} needs features {missing} that the dataset lacks "
+            f"(it has {sorted(k for k in dataset.features if k not in ('index', 'timestamp'))})"
+        )
+    for key, dim in needed.items():
+        feature = dataset.features[key]
+        if dim is not None and list(feature["shape"]) != [dim]:
+            raise DatasetError(
+                f"{dataset.root}: feature {key!r} has shape {feature['shape']}; preset {config.name!r} expects [{dim}]"
+            )
+        if dim is None and feature["dtype"] not in ("video", "image"):
+            raise DatasetError(f"{dataset.root}: feature {key!r} is {feature['dtype']!r}, not a camera")
+    if dataset.num_frames == 0:
+        raise DatasetError(f"{dataset.root}: the dataset has no frames")
+
+
+def normalizer_from_dataset(dataset: LeRobotDataset, config: EnfoldConfig) -> Normalizer:
+    keys = (config.data.state_key, config.data.action_key)
+    if all(k in dataset.stats for k in keys):
+        return Normalizer.from_dataset_stats(dataset.stats, keys, config.data.normalization)
+    from .stats import feature_stats
+
+    return Normalizer.from_dataset_stats(
+        {k: feature_stats(dataset.columns[k]) for k in keys}, keys, config.data.normalization
+    )
+
+
+def resize_frames(frames: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(K, h, w, 3) uint8 -> (K, height, width, 3) uint8, antialiased bilinear; a no-op at the right size."""
+    if frames.shape[1:3] == (height, width):
+        return frames
+    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float()
+    x = F.interpolate(x, size=(height, width), mode="bilinear", antialias=True, align_corners=False)
+    return x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
+
+
+class FrameCache:
+    """Every camera frame decoded once, at the training resolution, into uint8 memory maps (for small datasets)."""
+
+    def __init__(self, dataset: LeRobotDataset, config: EnfoldConfig, cache_dir: str | Path) -> None:
+        self.dir = Path(cache_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.arrays: dict[str, np.ndarray] = {}
+        fingerprint = dataset_fingerprint(dataset)
+        for view in config.views:
+            key = config.data.image_key(view.name)
+            path = self.dir / f"{key}-{view.height}x{view.width}-{fingerprint}.u8"
+            shape = (dataset.num_frames, view.height, view.width, 3)
+            if not path.exists():
+                self._build(dataset, key, view.height, view.width, path, shape)
+            self.arrays[key] = np.memmap(path, dtype=np.uint8, mode="r", shape=shape)
+
+    @staticmethod
+    def _build(dataset: LeRobotDataset, key: str, height: int, width: int, path: Path, shape: tuple) -> None:
+        from tqdm.auto import tqdm
+
+        tmp = path.with_suffix(".tmp")
+        array = np.memmap(tmp, dtype=np.uint8, mode="w+", shape=shape)
+        for episode in tqdm(dataset.episodes, desc=f"caching {key}", unit="episode", leave=False):
+            frames = dataset.camera_frames(key, episode.index, range(episode.length))
+            array[episode.start : episode.start + episode.length] = resize_frames(frames, height, width)
+        array.flush()
+        del array
+        tmp.rename(path)
+
+    def frames(self, key: str, global_indices: np.ndarray) -> np.ndarray:
+        return np.asarray(self.arrays[key][global_indices])
+
+
+def dataset_fingerprint(dataset: LeRobotDataset) -> str:
+    """Changes whenever the dataset's metadata or any of its files change (size or modification time)."""
+    digest = hashlib.sha256(json.dumps(dataset.info, sort_keys=True).encode())
+    for path in sorted(p for p in dataset.root.rglob("*") if p.is_file()):
+        stat = path.stat()
+        digest.update(f"{path.relative_to(dataset.root)}:{stat.st_size}:{stat.st_mtime_ns}".encode())
+    return digest.hexdigest()[:16]
+
+
+class EnfoldWindows(torch.utils.data.Dataset):
+    """A map-style dataset of training windows, one per frame (every frame can start a window)."""
+
+    def __init__(
+        self,
+        dataset: LeRobotDataset,
+        config: EnfoldConfig,
+        normalizer: Normalizer | None = None,
+        frame_cache: FrameCache | None = None,
+    ) -> None:
+        check_dataset_fits(dataset, config)
+        self.dataset, self.config = dataset, config
+        self.normalizer = normalizer or normalizer_from_dataset(dataset, config)
+        self.frame_cache = frame_cache
+        self.state = self.normalizer.normalize(config.data.state_key, dataset.columns[config.data.state_key])
+        self.actions = self.normalizer.normalize(config.data.action_key, dataset.columns[config.data.action_key])
+
+    def __len__(self) -> int:
+        return self.dataset.num_frames
+
+    def __getitem__(self, index: int) -> dict:
+        ds, cfg = self.dataset, self.config
+        episode = ds.episode(int(ds.episode_of_frame[index]))
+        t = int(ds.frame_in_episode[index])
+        idx = window_indices(
+            t, episode.length, cfg.temporal.action_horizon, cfg.temporal.video_future_frames, cfg.temporal.video_stride
+        )
+        views, video = {}, {}
+        for view in cfg.views:
+            key = cfg.data.image_key(view.name)
+            if self.frame_cache is not None:
+                clip = self.frame_cache.frames(key, episode.start + idx.clip)
+            else:
+                clip = resize_frames(ds.camera_frames(key, episode.index, idx.clip), view.height, view.width)
+            clip = torch.from_numpy(np.ascontiguousarray(clip)).permute(0, 3, 1, 2)  # (1 + F, 3, H, W) uint8
+            views[view.name], video[view.name] = clip[0], clip
+        return {
+            "views": views,
+            "video": video,
+            "state": torch.from_numpy(self.state[index]),
+            "actions": torch.from_numpy(self.actions[episode.start + idx.actions]),
+            "action_is_pad": torch.from_numpy(idx.action_is_pad),
+            "instruction": ds.task_of_frame(index),
+            "index": index,
+        }
+
+
+def collate_windows(samples: Sequence[dict]) -> EnfoldBatch:
+    views = {k: torch.stack([s["views"][k] for s in samples]) for k in samples[0]["views"]}
+    video = {k: torch.stack([s["video"][k] for s in samples]) for k in samples[0]["video"]}
+    return EnfoldBatch(
+        views=views,
+        video=video,
+        state=torch.stack([s["state"] for s in samples]),
+        actions=torch.stack([s["actions"] for s in samples]),
+        action_is_pad=torch.stack([s["action_is_pad"] for s in samples]),
+        instruction=[s["instruction"] for s in samples],
+    )

@@ -1,0 +1,190 @@
+"""LeRobot v3.0 round trip, on-disk layout, and clear errors on broken datasets."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from conftest import INSTRUCTIONS, TINY_FEATURES, write_synthetic_dataset
+from enfold.data.lerobot import DatasetError, LeRobotDataset, LeRobotWriter
+from enfold.data.stats import feature_stats
+from enfold.data.video import VideoDecodeError
+
+MIXED_FEATURES = {**TINY_FEATURES, "observation.images.gripper": {"dtype": "image", "shape": [64, 64, 3]}}
+
+
+def _check_frames(decoded: np.ndarray, original: np.ndarray, wanted: list[int]) -> None:
+    """Within codec tolerance, and the nearest original frame is the one asked for."""
+    for got, index in zip(decoded, wanted, strict=True):
+        errors = np.abs(original.astype(float) - got.astype(float)).mean(axis=(1, 2, 3))
+        assert errors[index] < 3.0, f"frame {index}: mean error {errors[index]:.2f}"
+        assert errors.argmin() == index
+
+
+@pytest.mark.parametrize("vcodec", ["h264", "av1"])
+def test_round_trip(tmp_path, vcodec):
+    episodes = write_synthetic_dataset(tmp_path / "ds", features=MIXED_FEATURES, vcodec=vcodec)
+    ds = LeRobotDataset(tmp_path / "ds")
+    assert ds.num_episodes == 3 and ds.num_frames == sum(len(e["action"]) for e in episodes)
+    assert ds.tasks == INSTRUCTIONS and ds.video_keys == ["observation.images.scene"]
+    assert ds.image_keys == ["observation.images.gripper"]
+    for i, original in enumerate(episodes):
+        episode = ds.episode(i)
+        rows = slice(episode.start, episode.start + episode.length)
+        for key in ("observation.state", "action"):
+            assert np.array_equal(ds.columns[key][rows], original[key])
+        wanted = [0, 7, episode.length - 1]
+        _check_frames(
+            ds.camera_frames("observation.images.scene", i, wanted), original["observation.images.scene"], wanted
+        )
+        assert np.array_equal(
+            ds.camera_frames("observation.images.gripper", i, wanted), original["observation.images.gripper"][wanted]
+        )  # PNG in parquet: lossless
+        assert ds.task_of_frame(episode.start) == INSTRUCTIONS[i % 2]
+    # stats.json equals the stats recomputed from all frames
+    for key in ("observation.state", "action"):
+        recomputed = feature_stats(np.concatenate([e[key] for e in episodes]))
+        for name in ("mean", "std", "min", "max", "count"):
+            assert np.allclose(ds.stats[key][name], recomputed[name], atol=1e-6), (key, name)
+        for name in ("q01", "q99"):  # count-weighted per-episode quantiles, as LeRobot aggregates them
+            assert np.allclose(ds.stats[key][name], recomputed[name], atol=0.35), (key, name)
+    assert ds.stats["observation.images.scene"]["mean"].shape == (3, 1, 1)
+
+
+def test_layout_follows_lerobot_v3(tmp_path):
+    write_synthetic_dataset(tmp_path / "ds")
+    root = tmp_path / "ds"
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0"
+    assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    for key in (
+        "total_episodes",
+        "total_frames",
+        "total_tasks",
+        "chunks_size",
+        "data_files_size_in_mb",
+        "video_files_size_in_mb",
+        "fps",
+        "splits",
+        "robot_type",
+        "features",
+    ):
+        assert key in info, key
+    video = info["features"]["observation.images.scene"]
+    assert video["names"] == ["height", "width", "channels"] and video["info"]["video.codec"] == "h264"
+    assert info["features"]["timestamp"] == {"dtype": "float32", "shape": [1], "names": None}
+    schema = pq.read_schema(root / "data/chunk-000/file-000.parquet")
+    assert schema.field("observation.state").type == pa.list_(pa.float32(), 4)
+    assert schema.field("timestamp").type == pa.float32() and schema.field("index").type == pa.int64()
+    episodes = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
+    for column in (
+        "episode_index",
+        "tasks",
+        "length",
+        "data/chunk_index",
+        "data/file_index",
+        "dataset_from_index",
+        "dataset_to_index",
+        "videos/observation.images.scene/chunk_index",
+        "videos/observation.images.scene/from_timestamp",
+        "videos/observation.images.scene/to_timestamp",
+        "meta/episodes/chunk_index",
+        "stats/action/mean",
+        "stats/action/q99",
+    ):
+        assert column in episodes.column_names, column
+    to_ts = episodes.column("videos/observation.images.scene/to_timestamp").to_pylist()
+    from_ts = episodes.column("videos/observation.images.scene/from_timestamp").to_pylist()
+    assert from_ts[1:] == to_ts[:-1]  # episodes follow each other in one file
+    tasks = pd.read_parquet(root / "meta/tasks.parquet")  # LeRobot reads the task strings from the index
+    assert list(tasks.index) == INSTRUCTIONS and list(tasks["task_index"]) == [0, 1]
+    stats = json.loads((root / "meta/stats.json").read_text())
+    assert set(stats["action"]) == {"mean", "std", "min", "max", "count", "q01", "q99"}
+    assert (root / "videos/observation.images.scene/chunk-000/file-000.mp4").is_file()
+
+
+def test_wrong_codebase_version(tmp_path):
+    write_synthetic_dataset(tmp_path / "ds")
+    path = tmp_path / "ds/meta/info.json"
+    info = json.loads(path.read_text())
+    path.write_text(json.dumps({**info, "codebase_version": "v2.1"}))
+    with pytest.raises(DatasetError, match=r"info\.json: codebase_version 'v2\.1'"):
+        LeRobotDataset(tmp_path / "ds")
+
+
+def test_missing_and_truncated_parquet(tmp_path):
+    write_synthetic_dataset(tmp_path / "ds")
+    data = tmp_path / "ds/data/chunk-000/file-000.parquet"
+    content = data.read_bytes()
+    data.write_bytes(content[: len(content) // 2])
+    with pytest.raises(DatasetError, match=r"file-000\.parquet: unreadable parquet"):
+        LeRobotDataset(tmp_path / "ds")
+    data.unlink()
+    with pytest.raises(DatasetError, match=r"data/chunk-000/file-000\.parquet is missing"):
+        LeRobotDataset(tmp_path / "ds")
+
+
+def test_unreadable_video(tmp_path):
+    write_synthetic_dataset(tmp_path / "ds")
+    video = tmp_path / "ds/videos/observation.images.scene/chunk-000/file-000.mp4"
+    video.write_bytes(b"not an mp4 at all" * 100)
+    ds = LeRobotDataset(tmp_path / "ds")
+    with pytest.raises(VideoDecodeError, match=r"observation\.images\.scene/chunk-000/file-000\.mp4"):
+        ds.check_videos()
+    with pytest.raises(VideoDecodeError, match="cannot open video"):
+        ds.camera_frames("observation.images.scene", 0, [0])
+
+
+def test_failed_write_is_marked_incomplete_and_refused(tmp_path):
+    root = tmp_path / "ds"
+    with pytest.raises(ValueError, match="frames of shape"), LeRobotWriter(root, 20, TINY_FEATURES) as writer:
+        writer.add_episode(
+            {
+                k: np.zeros((3, *v["shape"]), np.uint8 if v["dtype"] == "video" else np.float32)
+                for k, v in TINY_FEATURES.items()
+            },
+            "reach",
+        )
+        writer.add_episode({k: np.zeros((3, 5)) for k in TINY_FEATURES}, "reach")
+    assert not root.exists()
+    marker = (tmp_path / "ds.incomplete" / "INCOMPLETE").read_text()
+    assert "ValueError" in marker and "frames of shape" in marker
+    with pytest.raises(DatasetError, match="incomplete dataset"):
+        LeRobotDataset(root)
+
+
+def test_killed_writer_leaves_only_a_marked_directory(tmp_path):
+    root = tmp_path / "ds"
+    script = textwrap.dedent(f"""
+        import sys, time
+        import numpy as np
+        sys.path.insert(0, {str(os.path.dirname(__file__))!r})
+        from conftest import TINY_FEATURES, synthetic_episode
+        from enfold.data.lerobot import LeRobotWriter
+        writer = LeRobotWriter({str(root)!r}, 20, TINY_FEATURES)
+        for i in range(1000):
+            writer.add_episode(synthetic_episode(30, i), "reach")
+            print(i, flush=True)
+    """)
+    process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    for _ in range(3):  # let it write a few episodes, then kill it mid-run
+        process.stdout.readline()
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert not root.exists()
+    assert (tmp_path / "ds.incomplete" / "INCOMPLETE").is_file()
+    with pytest.raises(DatasetError, match="incomplete"):
+        LeRobotDataset(root)
+    write_synthetic_dataset(root)  # a new run replaces the leftovers and completes
+    assert LeRobotDataset(root).num_episodes == 3 and not (tmp_path / "ds.incomplete").exists()
