@@ -31,6 +31,17 @@ def _presets(args: argparse.Namespace) -> int:
     return 0
 
 
+def _convert(args: argparse.Namespace) -> int:
+    from .data.convert_libero import convert_libero_hdf5
+
+    report = convert_libero_hdf5(args.source, args.destination, vcodec=args.vcodec)
+    print(
+        f"wrote {args.destination}: {report.demos} demos from {report.files} files, {report.frames_kept} frames; "
+        f"removed {report.noops_removed} no-op transitions, dropped {report.demos_dropped_empty} empty demos"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="enfold", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -39,6 +50,13 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("--preset", nargs="+", default=list(PRESETS), choices=list(PRESETS))
     info.add_argument("--json", action="store_true", help="one JSON line per preset")
     info.set_defaults(func=_info)
+
+    convert = sub.add_parser("convert", help="convert demonstrations to a LeRobot v3.0 dataset")
+    convert.add_argument("format", choices=["libero-hdf5"])
+    convert.add_argument("source", help="a LIBERO .hdf5 file or a directory of them")
+    convert.add_argument("destination", help="the dataset directory to create")
+    convert.add_argument("--vcodec", default="h264", choices=["h264", "av1"])
+    convert.set_defaults(func=_convert)
 
     presets = sub.add_parser("presets", help="list presets, or print one as JSON")
     presets.add_argument("name", nargs="?")
@@ -50,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, FileNotFoundError, FileExistsError) as err:
         print(f"enfold {args.command}: error: {err}", file=sys.stderr)
         return 2
 
