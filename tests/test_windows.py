@@ -113,3 +113,13 @@ def test_normalizer_round_trip(tiny_dataset, tiny_config, tmp_path, mode):
     if mode == "quantile":
         z = loaded.normalize("action", ds.columns["action"])
         assert np.quantile(z, 0.5) == pytest.approx(0, abs=0.3) and (np.abs(z) <= 1.5).mean() > 0.97
+
+
+def test_worker_processes_decode_after_the_parent_did(tiny_dataset, tiny_config):
+    """FFmpeg thread pools do not survive fork(); workers must still decode (regression: they deadlocked)."""
+    ds, _ = tiny_dataset
+    windows = EnfoldWindows(ds, tiny_config)
+    windows[0]  # the parent decodes first, as a training run's validation would
+    loader = torch.utils.data.DataLoader(windows, batch_size=4, num_workers=2, collate_fn=collate_windows, timeout=60)
+    batch = next(iter(loader))
+    assert batch.video["scene"].shape == (4, 9, 3, 64, 64)

@@ -42,6 +42,27 @@ def _convert(args: argparse.Namespace) -> int:
     return 0
 
 
+def _collect(args: argparse.Namespace) -> int:
+    from .envs.collect import collect_metaworld
+
+    report = collect_metaworld(
+        args.output,
+        demos_per_task=args.demos_per_task,
+        tasks=args.tasks,
+        views=tuple(args.views),
+        image_size=tuple(args.resolution),
+        max_episode_steps=args.max_steps,
+        seed=args.seed,
+        workers=args.workers,
+        vcodec=args.vcodec,
+    )
+    print(
+        f"wrote {report.output}: {report.demos_kept} demos kept, {report.demos_dropped} dropped (failed), "
+        f"{report.frames} frames, {report.wall_s:.0f} s"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="enfold", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -58,6 +79,19 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--vcodec", default="h264", choices=["h264", "av1"])
     convert.set_defaults(func=_convert)
 
+    collect = sub.add_parser("collect", help="scripted-expert demonstrations of a simulated benchmark, as LeRobot v3")
+    collect.add_argument("--benchmark", default="metaworld-mt10", choices=["metaworld-mt10"])
+    collect.add_argument("--output", required=True, help="the dataset directory to create")
+    collect.add_argument("--demos-per-task", type=int, default=10)
+    collect.add_argument("--tasks", nargs="+", help="a subset of the MT10 tasks (default: all ten)")
+    collect.add_argument("--views", nargs="+", default=["scene", "gripper"], choices=["scene", "gripper"])
+    collect.add_argument("--resolution", nargs=2, type=int, default=[64, 64], metavar=("HEIGHT", "WIDTH"))
+    collect.add_argument("--max-steps", type=int, default=300, help="episode step limit")
+    collect.add_argument("--seed", type=int, default=0, help="offset of the collection seeds")
+    collect.add_argument("--workers", type=int, default=2, help="rollout processes")
+    collect.add_argument("--vcodec", default="h264", choices=["h264", "av1"])
+    collect.set_defaults(func=_collect)
+
     presets = sub.add_parser("presets", help="list presets, or print one as JSON")
     presets.add_argument("name", nargs="?")
     presets.set_defaults(func=_presets)
@@ -68,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError, FileExistsError) as err:
+    except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as err:
         print(f"enfold {args.command}: error: {err}", file=sys.stderr)
         return 2
 

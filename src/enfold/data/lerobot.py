@@ -241,7 +241,9 @@ class LeRobotWriter:
         finally:
             (self.root / INCOMPLETE_MARKER).write_text(f"incomplete: {reason}\n")
 
-    def finalize(self) -> Path:
+    def finalize(self, extra_meta: Mapping[str, Any] | None = None) -> Path:
+        """Write the metadata and move the dataset into place; `extra_meta` adds JSON files under meta/ (LeRobot
+        ignores them)."""
         if not self.episodes:
             self.abort("no episode was written")
             raise ValueError(f"{self.root}: no episode was written; the dataset is left marked incomplete")
@@ -287,6 +289,8 @@ class LeRobotWriter:
             "features": {**features, **DEFAULT_FEATURES},
         }
         _write_json(self.root / INFO_PATH, info)
+        for name, content in (extra_meta or {}).items():
+            _write_json(self.root / "meta" / name, content)
         (self.root / INCOMPLETE_MARKER).unlink()
         _fsync_tree(self.root)
         os.rename(self.root, self.final_root)

@@ -6,6 +6,7 @@ timestamp a sample needs and decodes forward only to the last one, never the who
 
 from __future__ import annotations
 
+import os
 from collections import OrderedDict
 from fractions import Fraction
 from pathlib import Path
@@ -85,7 +86,7 @@ class VideoReader:
             self.stream = self.container.streams.video[0]
         except (av.error.FFmpegError, IndexError, OSError) as err:
             raise VideoDecodeError(f"cannot open video {self.path}: {err}") from err
-        self.stream.thread_type = "AUTO"
+        # FFmpeg thread pools do not survive fork(): decode and convert single-threaded, so data-loader workers work
         rate = self.stream.average_rate or self.stream.guessed_rate
         self.frame_period = 1.0 / float(rate) if rate else None
 
@@ -104,7 +105,7 @@ class VideoReader:
                 t = frame.pts * time_base
                 if t >= first - tolerance:
                     times.append(t)
-                    images.append(frame.to_ndarray(format="rgb24"))
+                    images.append(frame.to_ndarray(format="rgb24", threads=1))  # fork-safe: no sws threads
                 if t >= last - 1e-9:
                     break
         except av.error.FFmpegError as err:
@@ -126,14 +127,23 @@ class VideoReader:
         self.container.close()
 
 
+# Readers inherited through fork(): FFmpeg's decoder threads do not survive it, so a child never touches them, not
+# even to close them (that can deadlock); they are kept referenced here and left alone.
+_INHERITED: list = []
+
+
 class VideoReaderPool:
-    """Keeps the most recently used files open (one pool per data-loader worker)."""
+    """Keeps the most recently used files open, per process (so each data-loader worker opens its own)."""
 
     def __init__(self, max_open: int = 16) -> None:
         self.max_open = max_open
         self.readers: OrderedDict[Path, VideoReader] = OrderedDict()
+        self.pid = os.getpid()
 
     def get(self, path: Path) -> VideoReader:
+        if self.pid != os.getpid():
+            _INHERITED.append(self.readers)
+            self.readers, self.pid = OrderedDict(), os.getpid()
         reader = self.readers.pop(path, None) or VideoReader(path)
         self.readers[path] = reader
         while len(self.readers) > self.max_open:
@@ -141,4 +151,4 @@ class VideoReaderPool:
         return reader
 
     def __getstate__(self) -> dict:
-        return {"max_open": self.max_open, "readers": OrderedDict()}  # open files do not cross process boundaries
+        return {"max_open": self.max_open, "readers": OrderedDict(), "pid": -1}  # open files stay in their process

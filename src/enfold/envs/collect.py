@@ -1,0 +1,158 @@
+"""`enfold collect --benchmark metaworld-mt10`: scripted-expert demonstrations of MT10 as a LeRobot v3.0 dataset.
+
+Episodes are rolled out in worker processes (rendering is the cost), one task at a time, and written in (task, seed)
+order, so the same arguments give the same dataset. Failed demonstrations are dropped, counted and replaced by the
+next seed. Seeds are recorded in meta/enfold_collection.json; evaluation draws from a disjoint range.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from ..data.lerobot import LeRobotWriter
+
+COLLECTION_SEEDS = range(0, 1_000_000)  # evaluation seeds start at 1_000_000: never an initial state seen in training
+SEEDS_PER_TASK = 10_000  # task i draws its seeds from [i * SEEDS_PER_TASK, (i + 1) * SEEDS_PER_TASK)
+MAX_ATTEMPTS_FACTOR = 3  # give up on a task after this many times the requested demos
+
+
+@dataclass
+class CollectionReport:
+    output: str
+    demos_kept: int = 0
+    demos_dropped: int = 0
+    frames: int = 0
+    wall_s: float = 0.0
+    per_task: dict[str, dict[str, int]] = field(default_factory=dict)
+    dropped: list[dict] = field(default_factory=list)
+
+
+def _worker_rollout(job: tuple[str, int, tuple[str, ...], tuple[int, int], int]):
+    """Runs in a worker process: one expert episode (the env of the last task is kept for the next job)."""
+    from .metaworld import MetaWorldConfig, MetaWorldEnv, rollout_expert
+
+    task, seed, views, image_size, max_steps = job
+    config = MetaWorldConfig(views=views, image_size=image_size, max_episode_steps=max_steps)
+    cached = getattr(_worker_rollout, "env", None)
+    if cached is None or cached.task != task or cached.config != config:
+        if cached is not None:
+            cached.close()
+        cached = _worker_rollout.env = MetaWorldEnv(task, config)
+    return rollout_expert(task, seed, config, env=cached), cached.fps
+
+
+def collect_metaworld(
+    output: str | Path,
+    demos_per_task: int = 10,
+    tasks: Sequence[str] | None = None,
+    views: Sequence[str] = ("scene", "gripper"),
+    image_size: tuple[int, int] = (64, 64),
+    max_episode_steps: int = 300,
+    seed: int = 0,
+    workers: int = 2,
+    vcodec: str = "h264",
+) -> CollectionReport:
+    from .metaworld import MT10_TASKS
+
+    tasks = list(tasks or MT10_TASKS)
+    unknown = [t for t in tasks if t not in MT10_TASKS]
+    if unknown:
+        raise ValueError(f"unknown MT10 tasks {unknown}; choose among {list(MT10_TASKS)}")
+    if demos_per_task < 1:
+        raise ValueError("demos_per_task must be at least 1")
+    if not 0 <= seed < SEEDS_PER_TASK - MAX_ATTEMPTS_FACTOR * demos_per_task:
+        raise ValueError(f"seed must leave room in [0, {SEEDS_PER_TASK}) for the task's attempts")
+    height, width = image_size
+    features = {
+        **{f"observation.images.{view}": {"dtype": "video", "shape": [height, width, 3]} for view in views},
+        "observation.state": {"dtype": "float32", "shape": [4], "names": ["hand_x", "hand_y", "hand_z", "gripper"]},
+        "action": {"dtype": "float32", "shape": [4], "names": ["dx", "dy", "dz", "gripper"]},
+    }
+    report = CollectionReport(output=str(output))
+    start = time.perf_counter()
+    writer: LeRobotWriter | None = None
+    episodes_meta = []
+    context = multiprocessing.get_context("spawn")  # a fresh GL context per worker, nothing inherited by fork()
+    try:
+        with (
+            context.Pool(workers) as pool,
+            tqdm(total=demos_per_task * len(tasks), desc="collect MT10", unit="demo") as bar,
+        ):
+            for task in tasks:
+                kept, attempts = _collect_task(
+                    pool, bar, task, demos_per_task, seed, views, image_size, max_episode_steps, report
+                )
+                if kept and writer is None:
+                    writer = LeRobotWriter(
+                        output, fps=kept[0][1], features=features, robot_type="sawyer", vcodec=vcodec
+                    )
+                for episode, _ in kept:
+                    frames = {f"observation.images.{v}": episode.views[v] for v in views}
+                    frames.update({"observation.state": episode.state, "action": episode.action})
+                    index = writer.add_episode(frames, episode.instruction)
+                    episodes_meta.append(
+                        {
+                            "episode_index": index,
+                            "task": task,
+                            "seed": episode.seed,
+                            "length": len(episode),
+                            "first_success": episode.first_success,
+                        }
+                    )
+                    report.frames += len(episode)
+                report.per_task[task] = {"kept": len(kept), "attempts": attempts}
+                report.demos_kept += len(kept)
+    except BaseException as err:
+        if writer is not None:
+            writer.abort(f"{type(err).__name__}: {err}")
+        raise
+    report.wall_s = time.perf_counter() - start
+    if writer is None or report.demos_kept == 0:
+        raise RuntimeError("no demonstration succeeded; nothing was written")
+    sidecar = {
+        "benchmark": "metaworld-mt10",
+        "views": list(views),
+        "image_size": [height, width],
+        "max_episode_steps": max_episode_steps,
+        "episodes": episodes_meta,
+        **asdict(report),
+    }
+    writer.finalize(extra_meta={"enfold_collection.json": sidecar})
+    return report
+
+
+def _collect_task(
+    pool,
+    bar,
+    task: str,
+    demos: int,
+    seed: int,
+    views: Sequence[str],
+    image_size: tuple[int, int],
+    max_steps: int,
+    report: CollectionReport,
+) -> tuple[list, int]:
+    """`demos` successful episodes of one task, sorted by seed; failures are counted and replaced."""
+    from .metaworld import MT10_TASKS
+
+    next_seed = list(MT10_TASKS).index(task) * SEEDS_PER_TASK + seed
+    kept, attempts = [], 0
+    while len(kept) < demos and attempts < MAX_ATTEMPTS_FACTOR * demos:
+        wanted = demos - len(kept)
+        jobs = [(task, next_seed + i, tuple(views), tuple(image_size), max_steps) for i in range(wanted)]
+        next_seed, attempts = next_seed + wanted, attempts + wanted
+        for episode, fps in pool.imap(_worker_rollout, jobs):
+            if episode.success:
+                kept.append((episode, fps))
+                bar.update(1)
+            else:
+                report.demos_dropped += 1
+                report.dropped.append({"task": task, "seed": episode.seed, "length": len(episode)})
+            bar.set_postfix(task=task, kept=report.demos_kept + len(kept), dropped=report.demos_dropped)
+    return sorted(kept, key=lambda item: item[0].seed), attempts

@@ -1,0 +1,362 @@
+"""MetaWorld MT10 as an image-and-proprioception environment, with MetaWorld's scripted experts for demonstrations.
+
+Observations are what the policies consume: camera views rendered off-screen (``scene``: a fixed camera that sees the
+robot and the whole table; ``gripper``: the wrist camera) and a 4-D proprioceptive state (hand xyz, gripper opening).
+The full 39-D MetaWorld observation is kept under ``raw`` because the scripted experts read object and goal positions.
+
+Rendering dominates the cost of a step on CPU, so each environment owns one renderer, created once, with MuJoCo's
+shadows, reflections and multi-sampling switched off (about ten times faster with Mesa's software rasteriser).
+"""
+
+from __future__ import annotations
+
+from enfold.envs.rendering import HeadlessGLError, configure_headless_gl
+
+# MUJOCO_GL must be in the environment before mujoco (imported by metaworld) is, so this runs before those imports.
+# A failure is kept rather than raised: the task tables below stay importable without OpenGL, and the error (naming the
+# missing libraries and scripts/install_system_deps.sh) is raised when an environment is built.
+try:
+    GL_BACKEND: str | None = configure_headless_gl()
+    _GL_ERROR: HeadlessGLError | None = None
+except HeadlessGLError as error:
+    GL_BACKEND, _GL_ERROR = None, error
+
+import atexit
+import dataclasses
+import functools
+import types
+import warnings
+import weakref
+from collections.abc import Callable, Mapping
+from typing import Any, TypedDict
+
+import mujoco
+import numpy as np
+from gymnasium.spaces import Box
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS, MT10_V3
+from metaworld.policies import ENV_POLICY_MAP
+from metaworld.policies.policy import Policy
+from metaworld.sawyer_xyz_env import SawyerXYZEnv
+
+__all__ = [
+    "GL_BACKEND",
+    "MT10_EXPERTS",
+    "MT10_TASKS",
+    "POST_SUCCESS_STEPS",
+    "RAW_OBS_DIM",
+    "STATE_DIM",
+    "UPSIDE_DOWN_CAMERAS",
+    "VIEW_NAMES",
+    "Episode",
+    "MetaWorldConfig",
+    "MetaWorldEnv",
+    "Observation",
+    "expert_action",
+    "orient_image",
+    "rollout_expert",
+]
+
+# The MT10 tasks in MetaWorld's own order, each with the instruction given to the policy. Colours name the goal
+# markers as rendered (reach: red, push: green, pick-place: blue): in the images they are the only cue to the goal.
+MT10_TASKS: Mapping[str, str] = types.MappingProxyType(
+    {
+        "reach-v3": "reach the red goal position",
+        "push-v3": "push the puck to the green goal",
+        "pick-place-v3": "pick up the puck and place it at the blue goal",
+        "door-open-v3": "open the door",
+        "drawer-open-v3": "open the drawer",
+        "drawer-close-v3": "close the drawer",
+        "button-press-topdown-v3": "press the button from the top",
+        "peg-insert-side-v3": "insert the peg into the hole from the side",
+        "window-open-v3": "slide the window open",
+        "window-close-v3": "slide the window closed",
+    }
+)
+assert tuple(MT10_TASKS) == tuple(MT10_V3), "MT10_TASKS must list MetaWorld's MT10 tasks in its order"
+
+# MetaWorld's scripted expert for each task (they succeed on about 98% of seeds).
+MT10_EXPERTS: Mapping[str, type[Policy]] = types.MappingProxyType({task: ENV_POLICY_MAP[task] for task in MT10_TASKS})
+
+VIEW_NAMES = ("scene", "gripper")
+STATE_DIM = 4  # hand xyz (raw[0:3]) and gripper opening in [0, 1] (raw[3]), MetaWorld's proprioceptive part
+RAW_OBS_DIM = 39  # (hand, gripper, objects) now and one step before (18 + 18), then the goal position (3)
+ACTION_DIM = 4  # hand xyz displacement and gripper effort, each in [-1, 1]
+
+# Steps recorded after the first success, so that a demonstration's last frames show the goal achieved and held.
+POST_SUCCESS_STEPS = 10
+
+# MetaWorld's corner cameras are declared with their image "up" axis pointing below the horizon, so they render upside
+# down. Rotating by 180 degrees (flipping both axes) gives the upright, unmirrored picture; a vertical flip alone would
+# mirror the scene left-right.
+UPSIDE_DOWN_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})
+
+
+@dataclasses.dataclass(frozen=True)
+class MetaWorldConfig:
+    """What an environment renders and how long an episode may last.
+
+    ``scene_camera`` "corner4" sees the robot and the whole table from the front-right (the viewpoint LeRobot's
+    MetaWorld uses); "gripperPOV" is the wrist camera looking down between the fingers. Experts need 36-250 steps
+    (median 45-92 per task), hence 300 steps by default.
+    """
+
+    views: tuple[str, ...] = VIEW_NAMES
+    image_size: tuple[int, int] = (64, 64)  # (height, width)
+    max_episode_steps: int = 300
+    scene_camera: str = "corner4"
+    gripper_camera: str = "gripperPOV"
+
+    def __post_init__(self) -> None:
+        unknown = [view for view in self.views if view not in VIEW_NAMES]
+        if not self.views or unknown or len(set(self.views)) != len(self.views):
+            raise ValueError(f"views must be distinct names among {VIEW_NAMES}, got {self.views}")
+        if len(self.image_size) != 2 or min(self.image_size) < 1:
+            raise ValueError(f"image_size must be (height, width) of positive ints, got {self.image_size}")
+        if self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be positive, got {self.max_episode_steps}")
+
+    def camera(self, view: str) -> str:
+        """The MuJoCo camera that renders ``view``."""
+        return {"scene": self.scene_camera, "gripper": self.gripper_camera}[view]
+
+
+class Observation(TypedDict):
+    views: dict[str, np.ndarray]  # view name -> uint8 (H, W, 3)
+    state: np.ndarray  # float32 (STATE_DIM,)
+    raw: np.ndarray  # float64 (RAW_OBS_DIM,), MetaWorld's full observation, for the experts
+
+
+@dataclasses.dataclass
+class Episode:
+    """One demonstration: per-step arrays of length T, where ``views``/``state`` are observed before ``action``."""
+
+    task: str
+    instruction: str
+    seed: int
+    views: dict[str, np.ndarray]  # view name -> uint8 (T, H, W, 3)
+    state: np.ndarray  # float32 (T, STATE_DIM)
+    action: np.ndarray  # float32 (T, ACTION_DIM), in [-1, 1]
+    reward: np.ndarray  # float32 (T,), MetaWorld's reward for each action
+    step_success: np.ndarray  # bool (T,), MetaWorld's success flag after each action
+    success: bool  # the task was achieved at some step
+    first_success: int | None  # index of the first step whose action achieved the task
+
+    def __len__(self) -> int:
+        return len(self.action)
+
+
+def orient_image(camera: str, image: np.ndarray) -> np.ndarray:
+    """``image`` as rendered by ``camera``, upright: cameras in UPSIDE_DOWN_CAMERAS are turned by 180 degrees."""
+    return np.ascontiguousarray(image[::-1, ::-1]) if camera in UPSIDE_DOWN_CAMERAS else image
+
+
+class MetaWorldEnv:
+    """One MT10 task, gymnasium-style: ``reset(seed)`` then ``step(action)`` until ``truncated``.
+
+    The seed alone determines the initial state (object and goal positions); ``terminated`` is always False as
+    MetaWorld tasks have no terminal state, and ``info["success"]`` says whether the task is achieved.
+    """
+
+    def __init__(self, task: str, config: MetaWorldConfig | None = None) -> None:
+        if _GL_ERROR is not None:
+            raise _GL_ERROR
+        if task not in MT10_TASKS:
+            raise ValueError(f"unknown MT10 task {task!r}; choose one of {list(MT10_TASKS)}")
+        self.task = task
+        self.instruction = MT10_TASKS[task]
+        self.config = config or MetaWorldConfig()
+        self._env = _make_seedable_env(task, self.config.max_episode_steps)
+        self.action_space: Box = self._env.action_space
+        self._cameras = {view: self.config.camera(view) for view in self.config.views}
+        self._camera_ids = {view: _camera_id(self._env.model, camera) for view, camera in self._cameras.items()}
+        self._renderer = _make_renderer(self._env.model, *self.config.image_size)
+        # mujoco terminates its EGL display at exit, and a renderer freed after that prints an EGLError; atexit runs the
+        # last registered first, and mujoco registered with the first renderer, so this closes ours in time.
+        self._close_at_exit = functools.partial(_close_renderer, weakref.ref(self._renderer))
+        atexit.register(self._close_at_exit)
+        self._steps: int | None = None  # None until the first reset, so stepping too early is caught
+
+    @property
+    def fps(self) -> int:
+        """Control rate: one action per simulator frame_skip (MetaWorld: 80 Hz)."""
+        return round(1.0 / self._env.dt)
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        return self._env.model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        return self._env.data
+
+    def reset(self, seed: int) -> Observation:
+        """Start an episode whose initial state is a function of ``seed`` only."""
+        if seed < 0:
+            raise ValueError(f"seed must be non-negative, got {seed}")
+        # MetaWorld draws the object/goal vector from env.np_random at reset when seeded_rand_vec is set; reseeding it
+        # here makes every reset independent of earlier episodes (mj_resetData clears the rest of the simulation).
+        self._env.seed(seed)
+        raw, _ = self._env.reset()
+        # MetaWorld's reset draws the goal twice and moves the goal site after its last forward pass, so until the first
+        # step the marker would be drawn at the discarded goal, not the observed one; recompute positions first.
+        mujoco.mj_forward(self._env.model, self._env.data)
+        self._steps = 0
+        return self._observation(raw)
+
+    def step(self, action: np.ndarray) -> tuple[Observation, float, bool, bool, dict[str, Any]]:
+        """Apply a 4-D action in [-1, 1] (MetaWorld clips beyond it): (obs, reward, terminated, truncated, info)."""
+        if self._steps is None or self._steps >= self.config.max_episode_steps:
+            raise RuntimeError("call reset() before step() (first use, or the episode was truncated)")
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (ACTION_DIM,) or not np.all(np.isfinite(action)):
+            raise ValueError(f"action must be {ACTION_DIM} finite values, got {action}")
+        raw, reward, terminated, _, info = self._env.step(action)
+        self._steps += 1
+        info = {**info, "success": bool(info["success"])}
+        truncated = self._steps >= self.config.max_episode_steps
+        return self._observation(raw), float(reward), bool(terminated), truncated, info
+
+    def render(self) -> dict[str, np.ndarray]:
+        """The configured views of the current state, upright, as uint8 (H, W, 3)."""
+        views = {}
+        for view, camera_id in self._camera_ids.items():
+            self._renderer.update_scene(self._env.data, camera=camera_id)
+            views[view] = orient_image(self._cameras[view], self._renderer.render())
+        return views
+
+    def close(self) -> None:
+        atexit.unregister(self._close_at_exit)
+        self._renderer.close()
+        self._env.close()
+
+    def __enter__(self) -> MetaWorldEnv:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def _observation(self, raw: np.ndarray) -> Observation:
+        raw = np.array(raw, dtype=np.float64)
+        return Observation(views=self.render(), state=raw[:STATE_DIM].astype(np.float32), raw=raw)
+
+
+def expert_action(task: str, raw_obs: np.ndarray) -> np.ndarray:
+    """MetaWorld's scripted expert action for ``task`` given the 39-D observation, clipped to [-1, 1] as float32.
+
+    Clipping changes nothing the environment does (it clips the motion and MuJoCo clamps the gripper control) but makes
+    the recorded action the one actually applied.
+    """
+    raw_obs = np.asarray(raw_obs, dtype=np.float64)
+    if raw_obs.shape != (RAW_OBS_DIM,):
+        raise ValueError(f"the expert needs MetaWorld's {RAW_OBS_DIM}-D observation (obs['raw']), got {raw_obs.shape}")
+    with warnings.catch_warnings():
+        # The experts' proportional gains exceed 1 on purpose and warn about it on every call.
+        warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
+        action = _expert(task).get_action(raw_obs)
+    return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+
+def rollout_expert(
+    task: str,
+    seed: int,
+    config: MetaWorldConfig | None = None,
+    progress: Callable[[int], object] | None = None,
+    *,
+    env: MetaWorldEnv | None = None,
+) -> Episode:
+    """Record the scripted expert on ``task`` from the initial state of ``seed``.
+
+    The episode ends POST_SUCCESS_STEPS steps after the first success, or at ``config.max_episode_steps``.
+    ``progress`` is called with 1 after every step (so ``tqdm.update`` fits). Pass ``env`` (built for the same task and
+    config) to reuse its simulator and renderer across demonstrations; otherwise one is built and closed here.
+    """
+    if env is None:
+        with MetaWorldEnv(task, config) as own_env:
+            return _record(own_env, seed, progress)
+    if env.task != task or (config is not None and env.config != config):
+        raise ValueError(f"env was built for {env.task!r} with {env.config}, not {task!r} with {config}")
+    return _record(env, seed, progress)
+
+
+def _record(env: MetaWorldEnv, seed: int, progress: Callable[[int], object] | None) -> Episode:
+    obs = env.reset(seed)
+    frames: list[Observation] = []
+    actions, rewards, successes = [], [], []
+    first_success: int | None = None
+    truncated = False
+    while not truncated and (first_success is None or len(actions) < first_success + 1 + POST_SUCCESS_STEPS):
+        action = expert_action(env.task, obs["raw"])
+        frames.append(obs)
+        obs, reward, _, truncated, info = env.step(action)
+        if info["success"] and first_success is None:
+            first_success = len(actions)
+        actions.append(action)
+        rewards.append(reward)
+        successes.append(info["success"])
+        if progress is not None:
+            progress(1)
+    return Episode(
+        task=env.task,
+        instruction=env.instruction,
+        seed=seed,
+        views={view: np.stack([frame["views"][view] for frame in frames]) for view in env.config.views},
+        state=np.stack([frame["state"] for frame in frames]),
+        action=np.stack(actions),
+        reward=np.asarray(rewards, dtype=np.float32),
+        step_success=np.asarray(successes, dtype=bool),
+        success=first_success is not None,
+        first_success=first_success,
+    )
+
+
+@functools.cache
+def _expert(task: str) -> Policy:
+    # The experts are stateless, so one instance per task serves every call.
+    if task not in MT10_EXPERTS:
+        raise ValueError(f"no expert for {task!r}; choose one of {list(MT10_EXPERTS)}")
+    return MT10_EXPERTS[task]()
+
+
+def _make_seedable_env(task: str, max_episode_steps: int) -> SawyerXYZEnv:
+    """The task's MetaWorld env, fully observable, drawing a fresh object/goal vector from its seeded RNG at each reset.
+
+    This is what MetaWorld's own ``*-goal-observable`` constructors set up, except that they freeze the vector after
+    one reset; drawing it from ``env.np_random`` (``seeded_rand_vec``) makes ``env.seed(s)`` fix the initial state
+    without touching numpy's global RNG as MetaWorld's benchmark task lists do.
+    """
+    env = ALL_V3_ENVIRONMENTS[task]()
+    env._partially_observable = False  # the goal position is part of the observation: the experts need it
+    del env.sawyer_observation_space  # a cached property that depends on the observability just changed
+    env._freeze_rand_vec = False
+    env.seeded_rand_vec = True
+    env._set_task_called = True  # no Task object: the randomisation above replaces MetaWorld's fixed task list
+    # MetaWorld refuses to step past its horizon (500 by default); ours is the one that counts.
+    env.max_path_length = max_episode_steps
+    return env
+
+
+def _camera_id(model: mujoco.MjModel, camera: str) -> int:
+    camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    if camera_id < 0:
+        names = [model.camera(i).name for i in range(model.ncam)]
+        raise ValueError(f"no camera {camera!r} in the MetaWorld model; it has {names}")
+    return camera_id
+
+
+def _close_renderer(renderer: weakref.ref[mujoco.Renderer]) -> None:
+    if (alive := renderer()) is not None:
+        alive.close()
+
+
+def _make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
+    """An off-screen renderer without the effects that cost most on a software rasteriser."""
+    # Multi-sampling is fixed when the GL context's buffers are created, so it must be off before the renderer exists.
+    model.vis.quality.offsamples = 0
+    # The off-screen buffer bounds the image size (MetaWorld declares 640x480); grow it for larger images.
+    model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+    model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+    renderer = mujoco.Renderer(model, height=height, width=width)
+    # Scene flags persist across update_scene calls; shadows alone cost ~8x, floor reflections another ~1.6x.
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+    return renderer

@@ -1,0 +1,90 @@
+"""`enfold collect` on the embedded MetaWorld benchmark: a small real run, and a run killed halfway."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from enfold.cli import main
+from enfold.data.lerobot import DatasetError, LeRobotDataset
+from enfold.envs.collect import SEEDS_PER_TASK
+
+
+def test_collect_writes_a_lerobot_dataset_of_expert_demos(tmp_path, capsys):
+    out = tmp_path / "mt"
+    assert (
+        main(
+            [
+                "collect",
+                "--output",
+                str(out),
+                "--tasks",
+                "reach-v3",
+                "button-press-topdown-v3",
+                "--demos-per-task",
+                "2",
+                "--workers",
+                "2",
+                "--resolution",
+                "48",
+                "64",
+            ]
+        )
+        == 0
+    )
+    assert "4 demos kept" in capsys.readouterr().out
+    ds = LeRobotDataset(out)
+    assert ds.num_episodes == 4 and ds.tasks == ["reach the red goal position", "press the button from the top"]
+    assert ds.features["observation.images.scene"]["shape"] == [48, 64, 3] and ds.fps == 80
+    assert ds.features["observation.state"]["shape"] == [4] and ds.features["action"]["shape"] == [4]
+    frames = ds.camera_frames("observation.images.gripper", 3, [0, 5])
+    assert frames.shape == (2, 48, 64, 3) and frames.std() > 5  # rendered, not blank
+    actions = ds.columns["action"]
+    assert np.abs(actions).max() <= 1.0 and actions.std() > 0.05
+    sidecar = json.loads((out / "meta/enfold_collection.json").read_text())
+    seeds = [e["seed"] for e in sidecar["episodes"]]
+    button = 6  # button-press-topdown-v3 is MT10 task 6: its seeds come from its own range
+    assert seeds[:2] == [0, 1] and seeds[2:] == [button * SEEDS_PER_TASK, button * SEEDS_PER_TASK + 1]
+    assert all(e["first_success"] is not None for e in sidecar["episodes"])
+    assert sidecar["demos_kept"] == 4
+    assert main(["collect", "--output", str(tmp_path / "other"), "--tasks", "not-a-task"]) == 2
+    assert "unknown MT10 tasks ['not-a-task']" in capsys.readouterr().err
+    assert main(["collect", "--output", str(out), "--tasks", "reach-v3"]) == 2  # refuses to overwrite
+    assert "already exists" in capsys.readouterr().err
+
+
+def test_killed_collect_leaves_a_marked_incomplete_directory(tmp_path):
+    out = tmp_path / "mt"
+    command = [
+        sys.executable,
+        "-m",
+        "enfold.cli",
+        "collect",
+        "--output",
+        str(out),
+        "--tasks",
+        "reach-v3",
+        "push-v3",
+        "--demos-per-task",
+        "3",
+        "--workers",
+        "1",
+    ]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    marker = tmp_path / "mt.incomplete" / "INCOMPLETE"
+    deadline = time.monotonic() + 120
+    while not marker.exists() and time.monotonic() < deadline:  # the first task is written; the second is running
+        time.sleep(0.2)
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    assert marker.exists(), "the collection never reached its first write"
+    assert not out.exists()
+    with pytest.raises(DatasetError, match="incomplete"):
+        LeRobotDataset(out)
