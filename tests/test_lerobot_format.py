@@ -188,3 +188,35 @@ def test_killed_writer_leaves_only_a_marked_directory(tmp_path):
         LeRobotDataset(root)
     write_synthetic_dataset(root)  # a new run replaces the leftovers and completes
     assert LeRobotDataset(root).num_episodes == 3 and not (tmp_path / "ds.incomplete").exists()
+
+
+def test_lerobot_written_variants_load(tmp_path):
+    """What LeRobot itself writes differs in details: tasks with an unnamed pandas index, variable-size list
+    columns from HF datasets, extra episode columns. The same values come back."""
+    episodes = write_synthetic_dataset(tmp_path / "ds")
+    root = tmp_path / "ds"
+    pd.DataFrame({"task_index": [0, 1]}, index=INSTRUCTIONS).to_parquet(root / "meta/tasks.parquet")
+    data_path = root / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(data_path)
+    for name in ("observation.state", "action"):
+        column = table.column(name).combine_chunks()
+        variable = pa.ListArray.from_arrays(
+            pa.array(np.arange(0, 4 * len(column) + 1, 4, dtype=np.int32)), column.flatten()
+        )
+        table = table.set_column(table.schema.get_field_index(name), name, variable)
+    pq.write_table(table, data_path)
+    episodes_path = root / "meta/episodes/chunk-000/file-000.parquet"
+    meta = pq.read_table(episodes_path)
+    pq.write_table(meta.append_column("some_new_lerobot_column", pa.array(["x"] * meta.num_rows)), episodes_path)
+    ds = LeRobotDataset(root)
+    assert ds.tasks == INSTRUCTIONS
+    assert np.array_equal(ds.columns["action"][: len(episodes[0]["action"])], episodes[0]["action"])
+
+
+def test_sampling_decodes_only_near_the_requested_frames(tmp_path):
+    write_synthetic_dataset(tmp_path / "ds", lengths=(400,))
+    ds = LeRobotDataset(tmp_path / "ds")
+    frames = ds.camera_frames("observation.images.scene", 0, [350, 354, 358])
+    assert frames.shape[0] == 3
+    reader = next(iter(ds._videos.readers.values()))
+    assert reader.frames_decoded < 20, f"decoded {reader.frames_decoded} frames of 400 for 3"

@@ -89,6 +89,7 @@ class VideoReader:
         # FFmpeg thread pools do not survive fork(): decode and convert single-threaded, so data-loader workers work
         rate = self.stream.average_rate or self.stream.guessed_rate
         self.frame_period = 1.0 / float(rate) if rate else None
+        self.frames_decoded = 0  # over this reader's life: shows that a sample decodes only what it needs
 
     def frames_at(self, timestamps: np.ndarray, tolerance_s: float | None = None) -> np.ndarray:
         """(len(timestamps), H, W, 3) uint8, each the decoded frame closest in time to the request."""
@@ -100,6 +101,7 @@ class VideoReader:
             self.container.seek(int(first / time_base), stream=self.stream, backward=True, any_frame=False)
             times, images = [], []
             for frame in self.container.decode(self.stream):
+                self.frames_decoded += 1
                 if frame.pts is None:
                     continue
                 t = frame.pts * time_base
