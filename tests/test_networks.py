@@ -31,7 +31,8 @@ def test_generator_forward_matches_diffusers(tiny_model, monkeypatch):
     condition[:, :, 0] = 1
     text = torch.randn(b, 5, tiny_model.config.text.token_dim)
     text_mask = torch.tensor([[True] * 5, [True] * 3 + [False] * 2])
-    ours = gen(latents, frame_sigmas, condition, text, text_mask, z=torch.zeros(b, 0, tiny_model.config.encoder.z_dim))
+    taps = tiny_model.config.generator.tap_layers
+    ours = gen(latents, frame_sigmas, condition, text, text_mask, z=None, taps=taps)
     theirs = gen.transformer(
         hidden_states=latents,
         timestep=frame_sigmas.view(b, 1, t, 1, 1),

@@ -152,11 +152,20 @@ class DataConfig:
         return self.image_key_prefix + view
 
 
+VARIANTS = ("multi-level", "single-level", "future-pixels", "action-only", "video-only")
+
+
 @dataclass(frozen=True)
 class LossConfig:
+    """The objective. `variant` selects the paper's ablations (Tables target_ablation, world_modeling_ability):
+    multi-level (Enfold), single-level (one teacher block), future-pixels (F predicts the future frames),
+    action-only (no G2R; the action loss trains the encoder), video-only (the generator without z)."""
+
     lambda_r2g: float = 1.0
     lambda_task: float = 1.0
     smooth_l1_beta: float = 1.0
+    variant: str = "multi-level"
+    single_level_tap: int | None = None  # the teacher block of "single-level"; None: the last of tap_layers
 
 
 @dataclass(frozen=True)
@@ -222,8 +231,27 @@ class EnfoldConfig:
         return self.latent_frames - 1, h // s // ph, w // s // pw
 
     @property
+    def teacher_taps(self) -> tuple[int, ...]:
+        """Generator blocks whose outputs form the G2R target under this variant."""
+        variant = self.loss.variant
+        if variant in ("multi-level", "video-only"):
+            return self.generator.tap_layers
+        if variant == "single-level":
+            tap = self.loss.single_level_tap
+            return (self.generator.tap_layers[-1] if tap is None else tap,)
+        return ()
+
+    @property
+    def uses_generator(self) -> bool:
+        """Whether training runs the generator (the future-pixels and action-only ablations do without it)."""
+        return self.loss.variant not in ("future-pixels", "action-only")
+
+    @property
     def g2r_target_dim(self) -> int:
-        return len(self.generator.tap_layers) * self.generator.hidden_size
+        if self.loss.variant == "future-pixels":  # the raw frames under one generator token
+            s, (_, ph, pw) = self.vae.spatial_compression, self.generator.patch_size
+            return self.vae.temporal_compression * 3 * (s * ph) * (s * pw)
+        return len(self.teacher_taps) * self.generator.hidden_size
 
     @property
     def multi_level_dim(self) -> int:
@@ -322,6 +350,11 @@ def _validate(config: EnfoldConfig) -> None:
             f"{name}: {t.vae_future_frames} future VAE frames not divisible by the VAE's temporal compression "
             f"{config.vae.temporal_compression}"
         )
+    if config.loss.variant not in VARIANTS:
+        raise ValueError(f"{name}: loss.variant {config.loss.variant!r} is not one of {VARIANTS}")
+    for layer in config.teacher_taps:
+        if not 0 <= layer < config.generator.num_layers:
+            raise ValueError(f"{name}: teacher block {layer} outside 0..{config.generator.num_layers - 1}")
     if config.data.normalization not in ("mean_std", "quantile"):
         raise ValueError(f"{name}: data.normalization must be 'mean_std' or 'quantile'")
     if not 0 < t.replan_steps <= t.action_horizon:

@@ -78,15 +78,40 @@ def compose_canvas(views: Mapping[str, torch.Tensor], layout: tuple[ViewLayout, 
     return canvas
 
 
+def training_components(config: EnfoldConfig) -> tuple[str, ...]:
+    """What a training step of this objective runs: the generator and VAE only where the variant uses them."""
+    parts = ["encoder", "action_head"]
+    if config.loss.variant != "action-only":
+        parts.append("prediction_head")
+    if config.uses_generator:
+        parts += ["generator", "vae"]
+    return tuple(c for c in FULL if c in parts)
+
+
+def future_pixel_target(clip: torch.Tensor, config: EnfoldConfig) -> torch.Tensor:
+    """The future-pixels ablation's target: the raw future frames under each generator token, in [-1, 1].
+
+    clip: (B, 3, 1 + F, H, W); future frames are grouped as the causal VAE groups them (temporal compression),
+    and each group is cut into the generator's spatial patches: (B, T' * h' * w', k * 3 * p * p).
+    """
+    k = config.vae.temporal_compression
+    p = config.vae.spatial_compression * config.generator.patch_size[1]
+    future = clip[:, :, 1:] * 2.0 - 1.0
+    b, c, f, h, w = future.shape
+    patches = future.reshape(b, c, f // k, k, h // p, p, w // p, p)
+    return patches.permute(0, 2, 4, 6, 3, 1, 5, 7).reshape(b, (f // k) * (h // p) * (w // p), k * c * p * p)
+
+
 class Enfold(nn.Module):
     def __init__(
         self,
         config: EnfoldConfig,
-        components: Iterable[str] = FULL,
+        components: Iterable[str] | None = None,
         text_encoder: HFTextEncoder | CachedTextEncoder | None = None,
     ) -> None:
         super().__init__()
         self.config = config
+        components = training_components(config) if components is None else tuple(components)
         self.components = tuple(c for c in FULL if c in set(components))
         unknown = set(components) - set(FULL)
         if unknown or not set(CONTROL) <= set(self.components):
@@ -160,43 +185,46 @@ class Enfold(nn.Module):
 
     def compute_losses(self, batch: EnfoldBatch, generator: torch.Generator | None = None) -> Losses:
         """L = L_G2R + lambda_R2G L_R2G + lambda_task L_task with the gradient routes of Eq. (gradient_flow)."""
-        if not set(FULL) <= set(self.components):
-            raise RuntimeError(f"training needs all components {FULL}; this model was built with {self.components}")
         cfg = self.config
-        self._check_views(batch.views)
-        batch_size = batch.state.shape[0]
-        self._check_vector(batch.state, cfg.action_head.state_dim, "state", 2)
-        self._check_vector(batch.actions, cfg.action_head.action_dim, "actions", 3)
-        if batch.actions.shape[:2] != (batch_size, cfg.temporal.action_horizon):
-            raise ValueError(
-                f"actions have shape {tuple(batch.actions.shape)}; expected "
-                f"({batch_size}, {cfg.temporal.action_horizon}, {cfg.action_head.action_dim})"
-            )
-        device = self.device
+        needed = training_components(cfg)
+        if not set(needed) <= set(self.components):
+            raise RuntimeError(f"training needs components {needed}; this model was built with {self.components}")
+        self._check_batch(batch)
+        batch_size, device = batch.state.shape[0], self.device
         text = batch.text.to(device) if batch.text is not None else self.encode_text(batch.instruction, batch_size)
         state, actions = batch.state.to(device).float(), batch.actions.to(device).float()
-
-        with torch.no_grad():  # frozen VAE
-            latents = self._future_latents(batch)
         encoded = self.encoder(self._canvas(batch.views), text.pooled)
+        variant = cfg.loss.variant
+        zero = encoded.z.new_zeros(())
 
         # ---- Eq. (gradient_flow): the only stop-gradients of Enfold -------------------------------------------
-        z_for_generator = encoded.z.detach()  # R2G teaches G to use z; it never shapes U
-        z_for_task = encoded.z.detach()  # the action head is a readout of z; task gradients never reach U
+        z_for_generator = None if variant == "video-only" else encoded.z.detach()  # R2G never shapes U
+        z_for_task = encoded.z if variant == "action-only" else encoded.z.detach()  # the task head is a readout
         # (the G2R target is detached below: G2R trains U and F only, never G)
 
-        # G2R + R2G: one teacher-forced generator pass over the real future at noise level t
-        sigmas = self.generator_schedule.sample_training_sigmas(batch_size, device, generator)
-        noise = _randn_like(latents, generator)
-        frame_sigmas, condition_mask = self._frame_conditioning(sigmas, latents)
-        noisy = torch.where(condition_mask.bool(), latents, add_noise(latents, noise, sigmas))
-        out = self.generator(noisy, frame_sigmas, condition_mask, text.tokens, text.mask, z_for_generator)
-        num_condition_tokens = latents.shape[-2] * latents.shape[-1] // _spatial_patch(cfg)
-        target = g2r_target(out.taps, num_condition_tokens).detach()  # sg(r_t^G)
-        loss_g2r = g2r_loss(self.prediction_head(encoded.multi_level, sigmas), target, cfg.loss.smooth_l1_beta)
-        loss_r2g = r2g_loss(out.velocity[:, :, 1:], velocity_target(latents, noise)[:, :, 1:])
+        loss_g2r = loss_r2g = zero
+        if cfg.uses_generator:
+            # G2R + R2G: one teacher-forced generator pass over the real future at noise level t
+            with torch.no_grad():  # frozen VAE
+                latents = self._future_latents(batch)
+            sigmas = self.generator_schedule.sample_training_sigmas(batch_size, device, generator)
+            noise = _randn_like(latents, generator)
+            frame_sigmas, condition_mask = self._frame_conditioning(sigmas, latents)
+            noisy = torch.where(condition_mask.bool(), latents, add_noise(latents, noise, sigmas))
+            out = self.generator(
+                noisy, frame_sigmas, condition_mask, text.tokens, text.mask, z_for_generator, taps=cfg.teacher_taps
+            )
+            num_condition_tokens = latents.shape[-2] * latents.shape[-1] // _spatial_patch(cfg)
+            target = g2r_target(out.taps, num_condition_tokens).detach()  # sg(r_t^G)
+            prediction = self.prediction_head(encoded.multi_level, sigmas)
+            loss_g2r = g2r_loss(prediction, target, cfg.loss.smooth_l1_beta)
+            loss_r2g = r2g_loss(out.velocity[:, :, 1:], velocity_target(latents, noise)[:, :, 1:])
+        elif variant == "future-pixels":
+            target = future_pixel_target(self._future_clip(batch), cfg)  # data: nothing to stop
+            prediction = self.prediction_head(encoded.multi_level, torch.zeros(batch_size, device=device))
+            loss_g2r = g2r_loss(prediction, target, cfg.loss.smooth_l1_beta)
 
-        # task: flow matching of the action chunk from sg(z) and the state
+        # task: flow matching of the action chunk from z (detached unless action-only) and the state
         schedule = self.action_head.schedule
         action_sigmas = schedule.sample_training_sigmas(batch_size, device, generator)
         action_noise = _randn_like(actions, generator)
@@ -210,9 +238,36 @@ class Enfold(nn.Module):
         total = loss_g2r + cfg.loss.lambda_r2g * loss_r2g + cfg.loss.lambda_task * loss_action
         return Losses(total=total, g2r=loss_g2r, r2g=loss_r2g, action=loss_action)
 
+    def _check_batch(self, batch: EnfoldBatch) -> None:
+        cfg = self.config
+        self._check_views(batch.views)
+        batch_size = batch.state.shape[0]
+        self._check_vector(batch.state, cfg.action_head.state_dim, "state", 2)
+        self._check_vector(batch.actions, cfg.action_head.action_dim, "actions", 3)
+        if batch.actions.shape[:2] != (batch_size, cfg.temporal.action_horizon):
+            raise ValueError(
+                f"actions have shape {tuple(batch.actions.shape)}; expected "
+                f"({batch_size}, {cfg.temporal.action_horizon}, {cfg.action_head.action_dim})"
+            )
+
+    def _future_clip(self, batch: EnfoldBatch) -> torch.Tensor:
+        """(B, 3, 1 + F, H, W) canvas clip in [0, 1] from the per-view video of the batch."""
+        cfg = self.config
+        if batch.video is None:
+            raise ValueError("training needs the future clip: pass `video` (per view) or precomputed `video_latents`")
+        self._check_views(batch.video, "video")
+        expected_frames = 1 + cfg.temporal.vae_future_frames
+        frames = {v.shape[-4] for v in batch.video.values()}
+        if frames != {expected_frames}:
+            raise ValueError(
+                f"video clips have {sorted(frames)} frames; preset {cfg.name!r} expects "
+                f"{expected_frames} (current + {cfg.temporal.vae_future_frames} at stride "
+                f"{cfg.temporal.video_stride})"
+            )
+        return self._canvas(batch.video).transpose(1, 2)
+
     def _future_latents(self, batch: EnfoldBatch) -> torch.Tensor:
         cfg = self.config
-        expected_frames = 1 + cfg.temporal.vae_future_frames
         if batch.video_latents is not None:
             latents = batch.video_latents.to(self.device).float()
             h, w = cfg.canvas_size
@@ -223,18 +278,7 @@ class Enfold(nn.Module):
                     f"video_latents have shape {tuple(latents.shape)}; expected (B, {', '.join(map(str, want))})"
                 )
             return latents
-        if batch.video is None:
-            raise ValueError("training needs the future clip: pass `video` (per view) or precomputed `video_latents`")
-        self._check_views(batch.video, "video")
-        frames = {v.shape[-4] for v in batch.video.values()}
-        if frames != {expected_frames}:
-            raise ValueError(
-                f"video clips have {sorted(frames)} frames; preset {cfg.name!r} expects "
-                f"{expected_frames} (current + {cfg.temporal.vae_future_frames} at stride "
-                f"{cfg.temporal.video_stride})"
-            )
-        clip = self._canvas(batch.video).transpose(1, 2)  # (B, 3, T, H, W)
-        return self.vae.encode(clip)
+        return self.vae.encode(self._future_clip(batch))
 
     def _frame_conditioning(self, sigmas: torch.Tensor, latents: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-frame noise levels (the clean conditioning frame at `conditioning_sigma`) and the condition mask."""
@@ -348,7 +392,7 @@ class Enfold(nn.Module):
     def from_pretrained(
         cls,
         directory: str | Path,
-        components: Iterable[str] = FULL,
+        components: Iterable[str] | None = None,
         device: torch.device | str = "cpu",
         text_encoder: HFTextEncoder | CachedTextEncoder | None = None,
     ) -> Enfold:

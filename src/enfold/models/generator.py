@@ -2,7 +2,7 @@
 on the instruction and on the detached representation z (R2G), with the block outputs exposed for G2R.
 
 `forward` is the transformer's own forward written out step by step, so that one teacher-forced pass returns both
-the velocity (for L_R2G) and the outputs of `tap_layers` (for the G2R target), and z joins the text context after
+the velocity (for L_R2G) and the outputs of the tapped blocks (for the G2R target), and z joins the text context after
 the transformer's cross-attention projection.
 """
 
@@ -108,11 +108,13 @@ class VideoGenerator(nn.Module):
         condition_mask: torch.Tensor,
         text_tokens: torch.Tensor,
         text_mask: torch.Tensor,
-        z: torch.Tensor,
+        z: torch.Tensor | None,
+        taps: tuple[int, ...] = (),
         padding_mask: torch.Tensor | None = None,
     ) -> GeneratorOutput:
         """latents: (B, C, T, h, w), the clean conditioning frame(s) and the noisy future; frame_sigmas: (B, T);
-        condition_mask: (B, 1, T, h, w), 1 on clean frames; text_tokens/mask: (B, L, D)/(B, L); z: (B, N, z_dim)."""
+        condition_mask: (B, 1, T, h, w), 1 on clean frames; text_tokens/mask: (B, L, D)/(B, L); z: (B, N, z_dim),
+        or None for the video-only generator; taps: the blocks whose outputs are returned."""
         tf = self.transformer
         batch, _, frames, height, width = latents.shape
         p_t, p_h, p_w = tf.config.patch_size
@@ -135,24 +137,25 @@ class VideoGenerator(nn.Module):
         )
 
         # 3. context: projected text tokens followed by projected z tokens
-        text = tf.crossattn_proj(text_tokens.to(hidden.dtype))
-        context = torch.cat([text, self.z_proj(z.to(hidden.dtype))], dim=1)
-        context_mask = torch.cat([text_mask.bool(), text_mask.new_ones(batch, z.shape[1], dtype=torch.bool)], dim=1)
+        context, context_mask = tf.crossattn_proj(text_tokens.to(hidden.dtype)), text_mask.bool()
+        if z is not None:
+            context = torch.cat([context, self.z_proj(z.to(hidden.dtype))], dim=1)
+            context_mask = torch.cat([context_mask, context_mask.new_ones(batch, z.shape[1])], dim=1)
         attention_mask = context_mask[:, None, None, :]
 
         # 4. blocks, keeping the outputs that form the G2R target
-        taps = []
+        outputs = []
         for index, block in enumerate(tf.transformer_blocks):
             args = (hidden, context, embedded_t, temb, rope, extra_pos, attention_mask)
             if torch.is_grad_enabled() and tf.gradient_checkpointing:
                 hidden = tf._gradient_checkpointing_func(block, *args)
             else:
                 hidden = block(*args)
-            if index in self.config.tap_layers:
-                taps.append(hidden)
+            if index in taps:
+                outputs.append(hidden)
 
         # 5. output head and unpatchify (diffusers' own permutation)
         hidden = tf.proj_out(tf.norm_out(hidden, embedded_t, temb))
         hidden = hidden.unflatten(2, (p_h, p_w, p_t, -1)).unflatten(1, grid)
         velocity = hidden.permute(0, 7, 1, 6, 2, 4, 3, 5).flatten(6, 7).flatten(4, 5).flatten(2, 3)
-        return GeneratorOutput(velocity=velocity, taps=taps)
+        return GeneratorOutput(velocity=velocity, taps=outputs)

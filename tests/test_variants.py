@@ -1,0 +1,72 @@
+"""The paper's ablation variants: what each builds, and where each loss's gradient goes."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from enfold import Enfold
+from enfold.models.enfold import future_pixel_target
+
+
+def _variant(config, variant, **extra):
+    return config.replace(loss=dataclasses.replace(config.loss, variant=variant, **extra))
+
+
+def _has_grad(module) -> bool:
+    return any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters())
+
+
+def test_action_only_trains_the_encoder_through_the_action_loss(tiny_config, tiny_batch, text_encoder):
+    model = Enfold(_variant(tiny_config, "action-only"), text_encoder=text_encoder)
+    assert model.components == ("encoder", "action_head")
+    losses = model.compute_losses(tiny_batch)
+    assert float(losses.g2r) == 0 and float(losses.r2g) == 0
+    losses.action.backward()
+    assert _has_grad(model.encoder) and _has_grad(model.action_head)
+
+
+def test_video_only_generator_never_sees_z(tiny_config, tiny_batch, text_encoder):
+    model = Enfold(_variant(tiny_config, "video-only"), text_encoder=text_encoder)
+    calls = []
+    model.generator.z_proj.register_forward_hook(lambda *_: calls.append(1))
+    losses = model.compute_losses(tiny_batch)
+    assert not calls
+    losses.total.backward()
+    assert _has_grad(model.generator.transformer) and not _has_grad(model.generator.z_proj)
+    assert _has_grad(model.encoder)
+
+
+def test_single_level_target_is_one_block(tiny_config, tiny_batch, text_encoder):
+    config = _variant(tiny_config, "single-level", single_level_tap=1)
+    assert config.teacher_taps == (1,) and config.g2r_target_dim == config.generator.hidden_size
+    model = Enfold(config, text_encoder=text_encoder)
+    assert torch.isfinite(model.compute_losses(tiny_batch).g2r)
+
+
+def test_future_pixels_predicts_the_frames_without_a_generator(tiny_config, tiny_batch, text_encoder):
+    config = _variant(tiny_config, "future-pixels")
+    model = Enfold(config, text_encoder=text_encoder)
+    assert "generator" not in model.components and "vae" not in model.components
+    losses = model.compute_losses(tiny_batch)
+    assert float(losses.r2g) == 0
+    losses.g2r.backward()
+    assert _has_grad(model.encoder) and _has_grad(model.prediction_head) and not _has_grad(model.action_head)
+    clip = torch.rand(2, 3, 9, 64, 128)
+    target = future_pixel_target(clip, config)
+    t, h, w = config.generator_grid
+    assert target.shape == (2, t * h * w, config.g2r_target_dim)
+    # token (latent frame 0, row 0, col 1) holds future frames 1..4, pixels [0:16, 16:32], scaled to [-1, 1]
+    patch = clip[0, :, 1:5, 0:16, 16:32] * 2 - 1
+    assert torch.allclose(target[0, 1], patch.permute(1, 0, 2, 3).reshape(-1))
+    with pytest.raises(ValueError, match="needs the future clip"):
+        model.compute_losses(dataclasses.replace(tiny_batch, video=None))
+
+
+def test_unknown_variant():
+    from enfold import get_preset
+
+    with pytest.raises(ValueError, match=r"loss\.variant 'pixels' is not one of"):
+        _variant(get_preset("tiny"), "pixels")
