@@ -63,6 +63,31 @@ def _collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from .train.trainer import TrainConfig, train
+
+    fields = {f for f in TrainConfig.__dataclass_fields__}
+    config = TrainConfig(**{k: v for k, v in vars(args).items() if k in fields and v is not None})
+    result = train(config)
+    if result.control is not None:  # the main process reports
+        losses = ", ".join(
+            f"{k} {result.first.get(k, float('nan')):.4f} -> {result.last.get(k, float('nan')):.4f}"
+            for k in ("g2r", "r2g", "action")
+        )
+        print(
+            f"trained {result.steps} steps in {result.wall_s:.0f} s ({losses}); checkpoint {result.checkpoint}; "
+            f"control export {result.control}"
+        )
+    return 0
+
+
+def _plot_run(args: argparse.Namespace) -> int:
+    from .train.metrics import plot_run
+
+    print(plot_run(args.run_dir, args.output))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="enfold", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -92,6 +117,46 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--vcodec", default="h264", choices=["h264", "av1"])
     collect.set_defaults(func=_collect)
 
+    train = sub.add_parser("train", help="train Enfold on a LeRobot dataset (accelerate launch / torchrun for many)")
+    train.add_argument("--preset", default="tiny", choices=list(PRESETS))
+    train.add_argument("--dataset", required=True)
+    train.add_argument("--output", required=True, help="the run directory")
+    train.add_argument("--stage", default="joint", choices=["joint", "generator-warmup"])
+    train.add_argument(
+        "--variant",
+        choices=["multi-level", "single-level", "future-pixels", "action-only", "video-only"],
+        help="an ablation of the objective",
+    )
+    train.add_argument("--steps", type=int)
+    train.add_argument("--batch-size", type=int, help="global batch size")
+    train.add_argument("--grad-accum", type=int)
+    train.add_argument("--learning-rate", type=float)
+    train.add_argument("--weight-decay", type=float)
+    train.add_argument("--warmup-steps", type=int)
+    train.add_argument("--seed", type=int)
+    train.add_argument("--save-every", type=int)
+    train.add_argument("--keep-last", type=int)
+    train.add_argument("--log-every", type=int)
+    train.add_argument("--num-workers", type=int)
+    train.add_argument("--precision", choices=["auto", "bf16", "fp32"])
+    train.add_argument("--gradient-checkpointing", action="store_true", default=None)
+    train.add_argument("--ema-decay", type=float)
+    train.add_argument("--vae", help="a trained VAE directory (enfold train-vae)")
+    train.add_argument("--init-from", help="an Enfold checkpoint to start the generator and VAE from")
+    train.add_argument("--latent-cache", help="a latent cache directory (enfold cache)")
+    train.add_argument("--text-cache", help="a directory for instruction embeddings")
+    train.add_argument("--frame-cache", help="a directory for decoded frames at the training resolution")
+    train.add_argument("--distributed", choices=["ddp", "fsdp"])
+    train.add_argument("--resume", action="store_true", default=None)
+    train.add_argument("--stop-after", type=int, help="end this invocation after N steps (continue with --resume)")
+    train.add_argument("--wandb-project", help="log to Weights & Biases (off unless given)")
+    train.set_defaults(func=_train)
+
+    plot = sub.add_parser("plot-run", help="draw a run's loss curves to PNG")
+    plot.add_argument("run_dir")
+    plot.add_argument("--output", help="the PNG (default RUN_DIR/plots/losses.png)")
+    plot.set_defaults(func=_plot_run)
+
     presets = sub.add_parser("presets", help="list presets, or print one as JSON")
     presets.add_argument("name", nargs="?")
     presets.set_defaults(func=_presets)
@@ -102,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as err:
+    except (ValueError, OSError, RuntimeError) as err:
         print(f"enfold {args.command}: error: {err}", file=sys.stderr)
         return 2
 

@@ -70,6 +70,7 @@ class PredictiveEncoder(nn.Module):
             self.vit = DINOv3ViTModel(dinov3_config(config))
         # RoPE coordinate jitter/rescale is a pretraining augmentation; fine-tuning sees fixed robot cameras.
         self.vit.config.pos_embed_shift = self.vit.config.pos_embed_jitter = self.vit.config.pos_embed_rescale = None
+        self.vit.embeddings.mask_token.requires_grad_(False)  # masked-image pretraining only; never used here
         self.text_proj = nn.Linear(text_dim, config.hidden_size)
         self.multi_level_norm = nn.LayerNorm(len(config.tap_layers) * config.hidden_size)
         self.z_proj = nn.Linear(config.hidden_size, config.z_dim)

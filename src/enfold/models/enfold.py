@@ -128,6 +128,16 @@ class Enfold(nn.Module):
             self.generator_schedule = FlowSchedule(shift=c.generator.flow_shift)
         if "vae" in self.components:
             self.vae = VideoVAE(c.vae)
+        if c.loss.variant != "action-only":
+            # Eq. (gradient_flow) reads z only detached (generator, action head) and trains U through the multi-level
+            # tokens, so the last norm and the z projection never receive a gradient: they stay as initialised (a
+            # fixed projection of trained features) and are frozen so DDP does not wait for their gradients.
+            for module in (self.encoder.vit.norm, self.encoder.z_proj, self.encoder.z_norm):
+                module.requires_grad_(False)
+        else:
+            self.encoder.multi_level_norm.requires_grad_(False)  # no prediction head reads the multi-level tokens
+        if c.loss.variant == "video-only" and "generator" in self.components:
+            self.generator.z_proj.requires_grad_(False)  # never used: the video-only generator sees no z
         self._text_encoder = text_encoder
 
     # --- inputs ---------------------------------------------------------------------------------------------------
@@ -182,6 +192,10 @@ class Enfold(nn.Module):
         return compose_canvas({k: _as_float_image(v.to(self.device)) for k, v in views.items()}, self.config.views)
 
     # --- training -------------------------------------------------------------------------------------------------
+
+    def forward(self, batch: EnfoldBatch, generator: torch.Generator | None = None) -> Losses:
+        """A training step's forward, so that DDP/FSDP wrappers see it: `compute_losses`."""
+        return self.compute_losses(batch, generator)
 
     def compute_losses(self, batch: EnfoldBatch, generator: torch.Generator | None = None) -> Losses:
         """L = L_G2R + lambda_R2G L_R2G + lambda_task L_task with the gradient routes of Eq. (gradient_flow)."""

@@ -1,0 +1,193 @@
+"""Training checkpoints, written atomically, and the control-only export.
+
+    RUN_DIR/checkpoints/step-000500/   config.json, model.safetensors, norm_stats.json, training_state/
+                                       (optimizer.pt, scheduler.pt, rng.pt + rng.json, state.json[, ema.safetensors])
+    RUN_DIR/control/                   config.json, model.safetensors (encoder + action head), norm_stats.json
+
+A checkpoint is written into `step-XXXXXX.tmp`, every file fsynced, then renamed: a crash at any moment leaves the
+previous checkpoints as they were, and a `.tmp` directory that is never read.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from ..data.stats import Normalizer
+from ..models.enfold import CONTROL, WEIGHTS_NAME, Enfold
+
+CHECKPOINTS = "checkpoints"
+CONTROL_DIR = "control"
+STATE_DIR = "training_state"
+_STEP_DIR = re.compile(r"^step-(\d{6,})$")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that could not be written or read; the message says what is intact."""
+
+
+@dataclass
+class TrainingState:
+    step: int
+    epoch: int
+    batches_in_epoch: int  # data-order position: batches of `epoch` already consumed
+    samples_seen: int
+    seed: int
+    world_size: int
+
+
+def step_dir(run_dir: Path, step: int) -> Path:
+    return run_dir / CHECKPOINTS / f"step-{step:06d}"
+
+
+def list_checkpoints(run_dir: str | Path) -> list[Path]:
+    """Complete checkpoints, oldest first (temporary directories of interrupted writes are ignored)."""
+    root = Path(run_dir) / CHECKPOINTS
+    if not root.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in root.iterdir() if (m := _STEP_DIR.match(p.name)) and p.is_dir()]
+    return [p for _, p in sorted(found)]
+
+
+def rng_state() -> dict[str, Any]:
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+    }
+
+
+def _save_rng(path: Path) -> None:
+    state = rng_state()
+    numpy_state = state["numpy"]
+    torch.save({"torch": state["torch"], "cuda": state["cuda"]}, path / "rng.pt")
+    (path / "rng.json").write_text(
+        json.dumps(
+            {
+                "numpy": [numpy_state[0], numpy_state[1].tolist(), *numpy_state[2:]],
+                "python": [state["python"][0], list(state["python"][1]), state["python"][2]],
+            }
+        )
+    )
+
+
+def _load_rng(path: Path) -> None:
+    tensors = torch.load(path / "rng.pt", weights_only=True)
+    torch.set_rng_state(tensors["torch"])
+    if tensors["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(tensors["cuda"])
+    data = json.loads((path / "rng.json").read_text())
+    kind, keys, *rest = data["numpy"]
+    np.random.set_state((kind, np.asarray(keys, dtype=np.uint32), *rest))
+    version, internal, gauss = data["python"]
+    random.setstate((version, tuple(internal), gauss))
+
+
+def save_checkpoint(
+    run_dir: str | Path,
+    model: Enfold,
+    normalizer: Normalizer,
+    optimizer: torch.optim.Optimizer,
+    scheduler: Any,
+    state: TrainingState,
+    ema: dict[str, torch.Tensor] | None = None,
+    keep_last: int = 3,
+) -> Path:
+    run_dir = Path(run_dir)
+    final = step_dir(run_dir, state.step)
+    tmp = final.with_name(final.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        model.save_pretrained(tmp)
+        normalizer.save(tmp / "norm_stats.json")
+        training = tmp / STATE_DIR
+        training.mkdir()
+        torch.save(optimizer.state_dict(), training / "optimizer.pt")
+        torch.save(scheduler.state_dict(), training / "scheduler.pt")
+        _save_rng(training)
+        if ema is not None:
+            save_file({k: v.contiguous() for k, v in ema.items()}, training / "ema.safetensors")
+        (training / "state.json").write_text(json.dumps(state.__dict__, indent=2) + "\n")
+        _fsync_dir_tree(tmp)
+        if final.exists():  # the same step saved again (a resumed run): replace it whole
+            shutil.rmtree(final)
+        os.rename(tmp, final)
+        _fsync(final.parent)
+    except OSError as err:
+        shutil.rmtree(tmp, ignore_errors=True)
+        previous = list_checkpoints(run_dir)
+        intact = f"the previous checkpoint {previous[-1]} is intact" if previous else "no earlier checkpoint exists"
+        raise CheckpointError(f"could not write checkpoint {final}: {err.strerror or err}; {intact}") from err
+    for old in list_checkpoints(run_dir)[:-keep_last] if keep_last > 0 else []:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def load_training_state(
+    checkpoint: Path, model: Enfold, optimizer: torch.optim.Optimizer, scheduler: Any
+) -> tuple[TrainingState, dict[str, torch.Tensor] | None]:
+    """Restore weights, optimizer, scheduler and RNG in place from `checkpoint`; returns its state and EMA."""
+    training = checkpoint / STATE_DIR
+    try:
+        weights = load_file(checkpoint / WEIGHTS_NAME)
+        model.load_state_dict({k: v for k, v in weights.items() if k.split(".")[0] in model.components})
+        optimizer.load_state_dict(torch.load(training / "optimizer.pt", weights_only=True))
+        scheduler.load_state_dict(torch.load(training / "scheduler.pt", weights_only=True))
+        _load_rng(training)
+        state = TrainingState(**json.loads((training / "state.json").read_text()))
+        ema = load_file(training / "ema.safetensors") if (training / "ema.safetensors").exists() else None
+    except (OSError, ValueError, KeyError, RuntimeError) as err:
+        raise CheckpointError(f"cannot resume from {checkpoint}: {err}") from err
+    return state, ema
+
+
+def export_control(
+    run_dir: str | Path, model: Enfold, normalizer: Normalizer, ema: dict[str, torch.Tensor] | None = None
+) -> Path:
+    """RUN_DIR/control: encoder + action head (EMA weights where kept) + stats, replaced atomically."""
+    run_dir = Path(run_dir)
+    final, tmp = run_dir / CONTROL_DIR, run_dir / (CONTROL_DIR + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    if ema is not None:
+        backup = {k: v.detach().clone() for k, v in model.state_dict().items() if k in ema}
+        model.load_state_dict(ema, strict=False)
+    try:
+        model.save_pretrained(tmp, components=CONTROL)
+    finally:
+        if ema is not None:
+            model.load_state_dict(backup, strict=False)
+    normalizer.save(tmp / "norm_stats.json")
+    _fsync_dir_tree(tmp)
+    old = run_dir / (CONTROL_DIR + ".old")
+    shutil.rmtree(old, ignore_errors=True)
+    if final.exists():
+        os.rename(final, old)
+    os.rename(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _fsync_dir_tree(root: Path) -> None:
+    for path in sorted(root.rglob("*")):
+        _fsync(path)
+    _fsync(root)

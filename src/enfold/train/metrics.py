@@ -1,0 +1,99 @@
+"""Training metrics: JSONL always, TensorBoard when installed, Weights & Biases only when asked; loss-curve plots."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+METRICS_FILE = "metrics.jsonl"
+LOSS_KEYS = ("g2r", "r2g", "action")
+
+
+class MetricsLogger:
+    def __init__(
+        self, run_dir: str | Path, wandb_project: str | None = None, config: dict | None = None, resume_step: int = 0
+    ) -> None:
+        self.run_dir = Path(run_dir)
+        self.path = self.run_dir / METRICS_FILE
+        if resume_step and self.path.exists():  # drop records past the checkpoint we resume from
+            kept = [line for line in self.path.read_text().splitlines() if json.loads(line)["step"] <= resume_step]
+            self.path.write_text("".join(line + "\n" for line in kept))
+        self.file = open(self.path, "a")  # noqa: SIM115 (kept open for the run)
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tensorboard = SummaryWriter(str(self.run_dir / "tensorboard"))
+        except ImportError:
+            self.tensorboard = None
+        self.wandb = None
+        if wandb_project:
+            import wandb  # optional: only imported when asked for
+
+            self.wandb = wandb.init(project=wandb_project, dir=str(self.run_dir), config=config, resume="allow")
+
+    def log(self, step: int, values: dict[str, Any]) -> None:
+        record = {"step": step, **values}
+        self.file.write(json.dumps(record) + "\n")
+        self.file.flush()
+        if self.tensorboard is not None:
+            for key, value in values.items():
+                if isinstance(value, (int, float)):
+                    self.tensorboard.add_scalar(key, value, step)
+        if self.wandb is not None:
+            self.wandb.log(values, step=step)
+
+    def close(self) -> None:
+        self.file.close()
+        if self.tensorboard is not None:
+            self.tensorboard.close()
+        if self.wandb is not None:
+            self.wandb.finish()
+
+
+def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
+    path = Path(run_dir) / METRICS_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: is {run_dir} a training run directory?")
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def plot_run(run_dir: str | Path, output: str | Path | None = None, smooth: int = 20) -> Path:
+    """Loss curves (raw and moving average) of a run, one panel per loss, as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    records = [r for r in read_metrics(run_dir) if "loss/total" in r]
+    if not records:
+        raise ValueError(f"{run_dir}: no loss records to plot yet")
+    steps = np.array([r["step"] for r in records])
+    keys = [k for k in ("total", *LOSS_KEYS) if f"loss/{k}" in records[0]]
+    figure, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.2), squeeze=False)
+    for axis, key in zip(axes[0], keys, strict=True):
+        values = np.array([r[f"loss/{key}"] for r in records], dtype=float)
+        axis.plot(steps, values, alpha=0.3, linewidth=0.8, label="logged")
+        if len(values) >= smooth:
+            kernel = np.ones(smooth) / smooth
+            axis.plot(steps[smooth - 1 :], np.convolve(values, kernel, mode="valid"), label=f"mean of {smooth}")
+        axis.set_title(
+            {
+                "total": "total",
+                "g2r": "G2R (SmoothL1)",
+                "r2g": "R2G (flow matching)",
+                "action": "action (flow matching)",
+            }[key]
+        )
+        axis.set_xlabel("step")
+        axis.set_yscale("log")
+        axis.grid(alpha=0.3)
+    axes[0][0].legend()
+    figure.suptitle(Path(run_dir).name)
+    figure.tight_layout()
+    output = Path(output) if output else Path(run_dir) / "plots" / "losses.png"
+    output.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(output, dpi=110)
+    plt.close(figure)
+    return output
