@@ -13,19 +13,13 @@ import time
 import torch
 
 from enfold.data.lerobot import LeRobotDataset
-from enfold.data.windows import EnfoldWindows, FrameCache, collate_windows
+from enfold.data.windows import EnfoldWindows, FrameCache, windows_loader
 from enfold.models.config import get_preset
 
 
 def measure(windows: EnfoldWindows, workers: int, batch_size: int, batches: int) -> float:
-    loader = torch.utils.data.DataLoader(
-        windows,
-        batch_size=batch_size,
-        shuffle=True,
-        num_workers=workers,
-        collate_fn=collate_windows,
-        persistent_workers=workers > 0,
-        generator=torch.Generator().manual_seed(0),
+    loader = windows_loader(
+        windows, batch_size, shuffle=True, num_workers=workers, generator=torch.Generator().manual_seed(0)
     )
     iterator = iter(loader)
     next(iterator)  # worker start-up and first decode are not throughput

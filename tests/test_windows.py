@@ -11,7 +11,7 @@ import torch
 from conftest import TINY_FEATURES, write_synthetic_dataset
 from enfold.data.lerobot import DatasetError, LeRobotDataset
 from enfold.data.stats import Normalizer
-from enfold.data.windows import EnfoldWindows, FrameCache, collate_windows, window_indices
+from enfold.data.windows import EnfoldWindows, FrameCache, collate_windows, window_indices, windows_loader
 
 
 def test_window_indices_pad_and_stride():
@@ -120,6 +120,5 @@ def test_worker_processes_decode_after_the_parent_did(tiny_dataset, tiny_config)
     ds, _ = tiny_dataset
     windows = EnfoldWindows(ds, tiny_config)
     windows[0]  # the parent decodes first, as a training run's validation would
-    loader = torch.utils.data.DataLoader(windows, batch_size=4, num_workers=2, collate_fn=collate_windows, timeout=60)
-    batch = next(iter(loader))
+    batch = next(iter(windows_loader(windows, batch_size=4, num_workers=2)))
     assert batch.video["scene"].shape == (4, 9, 3, 64, 64)

@@ -81,6 +81,34 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_vae(args: argparse.Namespace) -> int:
+    from .train.vae_stage import train_vae
+
+    options = {k: getattr(args, k) for k in ("steps", "batch_size", "learning_rate", "seed") if getattr(args, k)}
+    report = train_vae(args.dataset, args.output, preset=args.preset, **options)
+    print(f"wrote {args.output}: {report.to_dict()}")
+    return 0
+
+
+def _cache(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from .data.lerobot import LeRobotDataset
+    from .models.vae import VideoVAE
+    from .train.caches import build_latent_cache, build_text_cache
+
+    config = get_preset(args.preset)
+    if args.vae:
+        config = config.replace(vae=dataclasses.replace(config.vae, pretrained=args.vae))
+    dataset = LeRobotDataset(args.dataset)
+    latents = build_latent_cache(
+        dataset, config, VideoVAE(config.vae), f"{args.output}/latents", batch_size=args.batch_size
+    )
+    text = build_text_cache(dataset, config, args.output)
+    print(f"latent cache {latents}; text cache {text}; train with --latent-cache {latents} --text-cache {text}")
+    return 0
+
+
 def _plot_run(args: argparse.Namespace) -> int:
     from .train.metrics import plot_run
 
@@ -151,6 +179,24 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--stop-after", type=int, help="end this invocation after N steps (continue with --resume)")
     train.add_argument("--wandb-project", help="log to Weights & Biases (off unless given)")
     train.set_defaults(func=_train)
+
+    vae = sub.add_parser("train-vae", help="train the preset's video VAE on a dataset's clips (no pretrained VAE)")
+    vae.add_argument("--preset", default="tiny", choices=list(PRESETS))
+    vae.add_argument("--dataset", required=True)
+    vae.add_argument("--output", required=True, help="the VAE directory to create (diffusers format)")
+    vae.add_argument("--steps", type=int)
+    vae.add_argument("--batch-size", type=int)
+    vae.add_argument("--learning-rate", type=float)
+    vae.add_argument("--seed", type=int)
+    vae.set_defaults(func=_train_vae)
+
+    cache = sub.add_parser("cache", help="precompute the frozen VAE's clip latents and the instruction embeddings")
+    cache.add_argument("--preset", default="tiny", choices=list(PRESETS))
+    cache.add_argument("--dataset", required=True)
+    cache.add_argument("--output", required=True, help="cache directory (latents/ and text/ inside)")
+    cache.add_argument("--vae", help="the VAE directory training will use (enfold train-vae); default: the preset's")
+    cache.add_argument("--batch-size", type=int, default=16)
+    cache.set_defaults(func=_cache)
 
     plot = sub.add_parser("plot-run", help="draw a run's loss curves to PNG")
     plot.add_argument("run_dir")

@@ -2,7 +2,8 @@
 
 One window at frame t of an episode: the current frame of every view, the instruction, the state at t, the action
 chunk a[t : t + H] (indices past the episode end repeat its last action and are flagged in `action_is_pad`), and the
-generator's clip [t, t + s, ..., t + F*s] (F = future frames / stride; past the end the last frame repeats).
+generator's clip [t, t + s, ..., t + F*s] (F = future frames / stride; past the end the last frame repeats). Over a
+latent cache a window holds the clip's VAE latents instead and decodes only frame t.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -125,6 +127,12 @@ def dataset_fingerprint(dataset: LeRobotDataset) -> str:
     return digest.hexdigest()[:16]
 
 
+class LatentSource(Protocol):
+    """Precomputed VAE latents of every window's clip, by global frame index (`enfold.train.caches.LatentCache`)."""
+
+    def latents(self, indices: np.ndarray) -> torch.Tensor: ...  # (K, C, latent frames, h, w)
+
+
 class EnfoldWindows(torch.utils.data.Dataset):
     """A map-style dataset of training windows, one per frame (every frame can start a window)."""
 
@@ -134,11 +142,13 @@ class EnfoldWindows(torch.utils.data.Dataset):
         config: EnfoldConfig,
         normalizer: Normalizer | None = None,
         frame_cache: FrameCache | None = None,
+        latent_cache: LatentSource | None = None,
     ) -> None:
         check_dataset_fits(dataset, config)
         self.dataset, self.config = dataset, config
         self.normalizer = normalizer or normalizer_from_dataset(dataset, config)
         self.frame_cache = frame_cache
+        self.latent_cache = latent_cache  # given: samples carry the VAE latents of their clip, never the clip itself
         self.state = self.normalizer.normalize(config.data.state_key, dataset.columns[config.data.state_key])
         self.actions = self.normalizer.normalize(config.data.action_key, dataset.columns[config.data.action_key])
 
@@ -152,18 +162,23 @@ class EnfoldWindows(torch.utils.data.Dataset):
         idx = window_indices(
             t, episode.length, cfg.temporal.action_horizon, cfg.temporal.video_future_frames, cfg.temporal.video_stride
         )
+        frames = idx.clip[:1] if self.latent_cache is not None else idx.clip  # with latents: frame t only
         views, video = {}, {}
         for view in cfg.views:
             key = cfg.data.image_key(view.name)
             if self.frame_cache is not None:
-                clip = self.frame_cache.frames(key, episode.start + idx.clip)
+                clip = self.frame_cache.frames(key, episode.start + frames)
             else:
-                clip = resize_frames(ds.camera_frames(key, episode.index, idx.clip), view.height, view.width)
-            clip = torch.from_numpy(np.ascontiguousarray(clip)).permute(0, 3, 1, 2)  # (1 + F, 3, H, W) uint8
+                clip = resize_frames(ds.camera_frames(key, episode.index, frames), view.height, view.width)
+            clip = torch.from_numpy(np.ascontiguousarray(clip)).permute(0, 3, 1, 2)  # (len(frames), 3, H, W) uint8
             views[view.name], video[view.name] = clip[0], clip
+        if self.latent_cache is not None:
+            clip_input = {"video_latents": self.latent_cache.latents(np.array([index]))[0]}  # (C, T, h, w)
+        else:
+            clip_input = {"video": video}
         return {
             "views": views,
-            "video": video,
+            **clip_input,
             "state": torch.from_numpy(self.state[index]),
             "actions": torch.from_numpy(self.actions[episode.start + idx.actions]),
             "action_is_pad": torch.from_numpy(idx.action_is_pad),
@@ -174,12 +189,42 @@ class EnfoldWindows(torch.utils.data.Dataset):
 
 def collate_windows(samples: Sequence[dict]) -> EnfoldBatch:
     views = {k: torch.stack([s["views"][k] for s in samples]) for k in samples[0]["views"]}
-    video = {k: torch.stack([s["video"][k] for s in samples]) for k in samples[0]["video"]}
+    if "video_latents" in samples[0]:  # windows over a latent cache
+        video, video_latents = None, torch.stack([s["video_latents"] for s in samples])
+    else:
+        video, video_latents = {k: torch.stack([s["video"][k] for s in samples]) for k in samples[0]["video"]}, None
     return EnfoldBatch(
         views=views,
         video=video,
+        video_latents=video_latents,
         state=torch.stack([s["state"] for s in samples]),
         actions=torch.stack([s["actions"] for s in samples]),
         action_is_pad=torch.stack([s["action_is_pad"] for s in samples]),
         instruction=[s["instruction"] for s in samples],
+    )
+
+
+def windows_loader(
+    windows: EnfoldWindows,
+    batch_size: int,
+    sampler: torch.utils.data.Sampler | None = None,
+    shuffle: bool = False,
+    num_workers: int = 0,
+    drop_last: bool = False,
+    generator: torch.Generator | None = None,
+) -> torch.utils.data.DataLoader:
+    """A DataLoader of EnfoldBatch. With workers, tensors cross processes by shared-memory file name: the default
+    file-descriptor passing can hang a forked worker's reply (seen here under load), the file-system strategy can't."""
+    if num_workers > 0:
+        torch.multiprocessing.set_sharing_strategy("file_system")
+    return torch.utils.data.DataLoader(
+        windows,
+        batch_size=batch_size,
+        sampler=sampler,
+        shuffle=shuffle,
+        num_workers=num_workers,
+        drop_last=drop_last,
+        generator=generator,
+        collate_fn=collate_windows,
+        persistent_workers=False,
     )

@@ -20,7 +20,7 @@ import torch
 
 from ..data.lerobot import DatasetError, LeRobotDataset
 from ..data.stats import Normalizer
-from ..data.windows import EnfoldWindows, FrameCache, check_dataset_fits, collate_windows, normalizer_from_dataset
+from ..data.windows import EnfoldWindows, FrameCache, check_dataset_fits, normalizer_from_dataset, windows_loader
 from ..models.config import EnfoldConfig, get_preset
 from ..models.enfold import CONTROL, Enfold
 from .checkpoint import (
@@ -251,15 +251,7 @@ def train(cfg: TrainConfig) -> TrainResult:
         """Batches from the saved data position on, epoch after epoch."""
         while True:
             sampler = EpochOrder(len(windows), cfg.seed, state.epoch, rank, world, per_rank, state.batches_in_epoch)
-            loader = torch.utils.data.DataLoader(
-                windows,
-                batch_size=per_rank,
-                sampler=sampler,
-                drop_last=True,
-                num_workers=cfg.num_workers,
-                collate_fn=collate_windows,
-            )
-            yield from loader
+            yield from windows_loader(windows, per_rank, sampler=sampler, num_workers=cfg.num_workers, drop_last=True)
             state.epoch, state.batches_in_epoch = state.epoch + 1, 0
 
     from tqdm.auto import tqdm
