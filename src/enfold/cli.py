@@ -81,15 +81,6 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _train_vae(args: argparse.Namespace) -> int:
-    from .train.vae_stage import train_vae
-
-    options = {k: getattr(args, k) for k in ("steps", "batch_size", "learning_rate", "seed") if getattr(args, k)}
-    report = train_vae(args.dataset, args.output, preset=args.preset, **options)
-    print(f"wrote {args.output}: {report.to_dict()}")
-    return 0
-
-
 def _cache(args: argparse.Namespace) -> int:
     import dataclasses
 
@@ -169,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--precision", choices=["auto", "bf16", "fp32"])
     train.add_argument("--gradient-checkpointing", action="store_true", default=None)
     train.add_argument("--ema-decay", type=float)
-    train.add_argument("--vae", help="a trained VAE directory (enfold train-vae)")
+    train.add_argument("--vae", help="a VAE directory (diffusers AutoencoderKLWan) to use instead of the preset's")
     train.add_argument("--init-from", help="an Enfold checkpoint to start the generator and VAE from")
     train.add_argument("--latent-cache", help="a latent cache directory (enfold cache)")
     train.add_argument("--text-cache", help="a directory for instruction embeddings")
@@ -180,21 +171,11 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--wandb-project", help="log to Weights & Biases (off unless given)")
     train.set_defaults(func=_train)
 
-    vae = sub.add_parser("train-vae", help="train the preset's video VAE on a dataset's clips (no pretrained VAE)")
-    vae.add_argument("--preset", default="tiny", choices=list(PRESETS))
-    vae.add_argument("--dataset", required=True)
-    vae.add_argument("--output", required=True, help="the VAE directory to create (diffusers format)")
-    vae.add_argument("--steps", type=int)
-    vae.add_argument("--batch-size", type=int)
-    vae.add_argument("--learning-rate", type=float)
-    vae.add_argument("--seed", type=int)
-    vae.set_defaults(func=_train_vae)
-
     cache = sub.add_parser("cache", help="precompute the frozen VAE's clip latents and the instruction embeddings")
     cache.add_argument("--preset", default="tiny", choices=list(PRESETS))
     cache.add_argument("--dataset", required=True)
     cache.add_argument("--output", required=True, help="cache directory (latents/ and text/ inside)")
-    cache.add_argument("--vae", help="the VAE directory training will use (enfold train-vae); default: the preset's")
+    cache.add_argument("--vae", help="the VAE directory training will use; default: the preset's")
     cache.add_argument("--batch-size", type=int, default=16)
     cache.set_defaults(func=_cache)
 

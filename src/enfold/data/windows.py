@@ -149,6 +149,11 @@ class EnfoldWindows(torch.utils.data.Dataset):
         self.normalizer = normalizer or normalizer_from_dataset(dataset, config)
         self.frame_cache = frame_cache
         self.latent_cache = latent_cache  # given: samples carry the VAE latents of their clip, never the clip itself
+        cached = getattr(latent_cache, "num_windows", None)
+        if cached is not None and cached != dataset.num_frames:
+            raise DatasetError(
+                f"{dataset.root}: the latent cache holds {cached} windows, the dataset {dataset.num_frames}"
+            )
         self.state = self.normalizer.normalize(config.data.state_key, dataset.columns[config.data.state_key])
         self.actions = self.normalizer.normalize(config.data.action_key, dataset.columns[config.data.action_key])
 

@@ -74,10 +74,11 @@ def plot_run(run_dir: str | Path, output: str | Path | None = None, smooth: int 
     figure, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.2), squeeze=False)
     for axis, key in zip(axes[0], keys, strict=True):
         values = np.array([r[f"loss/{key}"] for r in records], dtype=float)
-        axis.plot(steps, values, alpha=0.3, linewidth=0.8, label="logged")
-        if len(values) >= smooth:
-            kernel = np.ones(smooth) / smooth
-            axis.plot(steps[smooth - 1 :], np.convolve(values, kernel, mode="valid"), label=f"mean of {smooth}")
+        window = max(1, min(smooth, len(values) // 5))  # short runs get a shorter moving average
+        axis.plot(steps, values, alpha=0.35 if window > 1 else 1.0, linewidth=0.9, label="logged")
+        if window > 1:
+            kernel = np.ones(window) / window
+            axis.plot(steps[window - 1 :], np.convolve(values, kernel, mode="valid"), label=f"mean of {window}")
         axis.set_title(
             {
                 "total": "total",
