@@ -59,6 +59,8 @@ def test_resume_equals_an_uninterrupted_run(dataset, tmp_path):
     assert first.steps == 3
     resumed = train(_config(dataset, tmp_path / "split", resume=True))
     assert resumed.steps == 6
+    again = train(_config(dataset, tmp_path / "split", resume=True))  # a finished run resumes to nothing to do
+    assert again.steps == 6 and again.last == {}
     a, b = _weights(tmp_path / "full", 6), _weights(tmp_path / "split", 6)
     assert a.keys() == b.keys()
     worst = max(float((a[k].float() - b[k].float()).abs().max()) for k in a)

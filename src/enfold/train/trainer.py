@@ -264,6 +264,7 @@ def train(cfg: TrainConfig) -> TrainResult:
         disable=not (main and cfg.progress),
     )
     stream, window, first, last_checkpoint = batches(), [], None, checkpoints[-1] if checkpoints else None
+    sums: dict[str, float] = {}  # the last step's losses (none when a finished run is resumed)
     started = last_log = time.perf_counter()
     samples_at_log = state.samples_seen
     try:
@@ -346,8 +347,7 @@ def train(cfg: TrainConfig) -> TrainResult:
     if main:
         control = export_control(run_dir, accelerator.unwrap_model(ddp_model), normalizer, ema)
     accelerator.wait_for_everyone()
-    last = sums if state.step else {}
-    return TrainResult(run_dir, state.step, first or {}, last, time.perf_counter() - started, last_checkpoint, control)
+    return TrainResult(run_dir, state.step, first or {}, sums, time.perf_counter() - started, last_checkpoint, control)
 
 
 def _open_latent_cache(cfg: TrainConfig, dataset: LeRobotDataset, config: EnfoldConfig, model: Enfold) -> dict:
