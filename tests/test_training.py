@@ -76,6 +76,24 @@ def test_resume_equals_an_uninterrupted_run(dataset, tmp_path):
     assert not hasattr(policy, "generator") and (tmp_path / "full/control/norm_stats.json").is_file()
 
 
+def test_ema_is_what_the_control_export_holds_and_survives_resume(dataset, tmp_path):
+    decay = 0.5  # large steps of the average, so a wrong recurrence shows
+    run = tmp_path / "ema"
+    train(_config(dataset, run, variant="action-only", save_every=1, keep_last=6, ema_decay=decay, stop_after=4))
+    train(_config(dataset, run, variant="action-only", save_every=1, keep_last=6, ema_decay=decay, resume=True))
+    ema = {s: load_file(run / f"checkpoints/step-{s:06d}/training_state/ema.safetensors") for s in range(1, 7)}
+    control = load_file(run / "control" / "model.safetensors")
+    assert ema[6].keys() and all(k.split(".")[0] in CONTROL for k in ema[6])
+    for step in range(2, 7):  # ema_s = decay * ema_(s-1) + (1 - decay) * weights_s, across the resume at step 4
+        weights = _weights(run, step)
+        for key, value in ema[step].items():
+            expected = decay * ema[step - 1][key] + (1 - decay) * weights[key].float()
+            assert torch.allclose(value, expected, atol=1e-6), (step, key)
+    assert all(torch.equal(control[k].float(), ema[6][k]) for k in ema[6])
+    final = _weights(run, 6)
+    assert max(float((control[k].float() - final[k].float()).abs().max()) for k in ema[6]) > 1e-4
+
+
 def test_existing_run_needs_resume_and_resume_needs_a_checkpoint(dataset, tmp_path):
     train(_config(dataset, tmp_path / "run", steps=3))
     with pytest.raises(FileExistsError, match="pass --resume"):

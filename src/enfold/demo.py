@@ -48,6 +48,7 @@ class DemoBudget:
     batch_size: int = 16
     learning_rate: float = 1e-3
     warmup_steps: int = 100
+    ema_decay: float | None = None  # EMA of the control weights (encoder + action head), exported for evaluation
     episodes_per_task: int = 5
     max_episode_steps: int = 300
     replan_steps: int = 10
@@ -83,7 +84,13 @@ BUDGETS: dict[str, DemoBudget] = {
     ),
     "default": DemoBudget(name="default"),
     "long": DemoBudget(
-        name="long", demos_per_task=20, vae_image_steps=1200, train_steps=12000, episodes_per_task=20, batch_size=16
+        name="long",
+        demos_per_task=20,
+        vae_image_steps=1200,
+        train_steps=12000,
+        batch_size=16,
+        ema_decay=0.999,  # a ~1000-step average: over 12,000 steps it smooths the last tenth of the cosine schedule
+        episodes_per_task=20,
     ),
 }
 
@@ -247,6 +254,7 @@ def _train(run_dir: Path, variant: str, plan: DemoBudget, seed: int) -> None:
             batch_size=plan.batch_size,
             learning_rate=plan.learning_rate,
             warmup_steps=plan.warmup_steps,
+            ema_decay=plan.ema_decay,
             seed=seed,
             save_every=max(1, plan.train_steps // 4),
             keep_last=1,
@@ -305,7 +313,14 @@ def write_report(output: str | Path) -> Path:
         plots[run] = Path(plot_run(output / run, output / "plots" / f"{run}-losses.png")).relative_to(output)
 
     lines = ["# enfold demo report", ""]
-    lines += [f"Budget `{settings['budget']['name']}`, seed {settings['seed']}.", ""]
+    budget = settings["budget"]
+    ema = f"EMA {budget['ema_decay']}" if budget.get("ema_decay") else "no EMA"
+    lines += [
+        f"Budget `{budget['name']}`, seed {settings['seed']}: {budget['demos_per_task']} demonstrations per task, "
+        f"{budget['train_steps']} training steps of batch {budget['batch_size']} (lr {budget['learning_rate']:g}, "
+        f"{ema}) for each policy, {budget['episodes_per_task']} evaluation episodes per task.",
+        "",
+    ]
     lines += ["## Stages", "", "| stage | wall time (s) | this invocation |", "|---|---:|---|"]
     for name, entry in stages.items():
         if name == "report":
