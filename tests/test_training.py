@@ -11,6 +11,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import warnings
 
 import pytest
 import torch
@@ -92,6 +93,9 @@ def test_ema_is_what_the_control_export_holds_and_survives_resume(dataset, tmp_p
     assert all(torch.equal(control[k].float(), ema[6][k]) for k in ema[6])
     final = _weights(run, 6)
     assert max(float((control[k].float() - final[k].float()).abs().max()) for k in ema[6]) > 1e-4
+    with warnings.catch_warnings():  # the untrained G2R/R2G losses (logged as 0) get no log-scaled panel
+        warnings.simplefilter("error")
+        plot_run(run)
 
 
 def test_existing_run_needs_resume_and_resume_needs_a_checkpoint(dataset, tmp_path):

@@ -70,7 +70,8 @@ def plot_run(run_dir: str | Path, output: str | Path | None = None, smooth: int 
     if not records:
         raise ValueError(f"{run_dir}: no loss records to plot yet")
     steps = np.array([r["step"] for r in records])
-    keys = [k for k in ("total", *LOSS_KEYS) if f"loss/{k}" in records[0]]
+    # A variant logs the losses it does not train as 0 (action-only: G2R and R2G); those get no panel.
+    keys = [k for k in ("total", *LOSS_KEYS) if f"loss/{k}" in records[0] and any(r[f"loss/{k}"] != 0 for r in records)]
     figure, axes = plt.subplots(1, len(keys), figsize=(4 * len(keys), 3.2), squeeze=False)
     for axis, key in zip(axes[0], keys, strict=True):
         values = np.array([r[f"loss/{key}"] for r in records], dtype=float)
