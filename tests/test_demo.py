@@ -44,6 +44,21 @@ def test_rerun_reuses_finished_stages(demo):
     assert sum("reused" in m for m in messages) == len(stages) - 1
 
 
+def test_a_run_written_before_a_budget_field_existed_is_reused(demo):
+    output, _, _ = demo
+    settings = output / "demo.json"
+    written = settings.read_text()
+    older = json.loads(written)
+    del older["budget"]["ema_decay"]  # added after the first demos were run; they trained without an EMA
+    settings.write_text(json.dumps(older))
+    try:
+        messages: list[str] = []
+        run_demo(output, budget="smoke", progress=False, say=messages.append)
+        assert sum("reused" in m for m in messages) >= len(RUNS)
+    finally:
+        settings.write_text(written)
+
+
 def test_other_settings_in_the_same_output_are_refused(demo):
     output, _, _ = demo
     with pytest.raises(ValueError, match="other settings"):

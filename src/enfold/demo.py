@@ -158,6 +158,9 @@ def run_demo(
     wanted = json.loads(json.dumps({"budget": dataclasses.asdict(plan), "seed": seed}))  # as the file holds it
     if settings.is_file():
         earlier = json.loads(settings.read_text())
+        # A budget field added since that run was written did not exist then: that run used its default.
+        defaults = {f.name: f.default for f in dataclasses.fields(DemoBudget) if f.default is not dataclasses.MISSING}
+        earlier["budget"] = {**json.loads(json.dumps(defaults)), **earlier.get("budget", {})}
         if earlier != wanted:
             raise ValueError(
                 f"{output} holds a demo run with other settings ({earlier}); use another --output or remove it"
