@@ -85,17 +85,12 @@ def _cache(args: argparse.Namespace) -> int:
     import dataclasses
 
     from .data.lerobot import LeRobotDataset
-    from .models.vae import VideoVAE
-    from .train.caches import build_latent_cache, build_text_cache
+    from .train.caches import build_caches
 
     config = get_preset(args.preset)
     if args.vae:
         config = config.replace(vae=dataclasses.replace(config.vae, pretrained=args.vae))
-    dataset = LeRobotDataset(args.dataset)
-    latents = build_latent_cache(
-        dataset, config, VideoVAE(config.vae), f"{args.output}/latents", batch_size=args.batch_size
-    )
-    text = build_text_cache(dataset, config, args.output)
+    latents, text = build_caches(LeRobotDataset(args.dataset), config, args.output, batch_size=args.batch_size)
     print(f"latent cache {latents}; text cache {text}; train with --latent-cache {latents} --text-cache {text}")
     return 0
 

@@ -219,14 +219,10 @@ def _train_vae(data: Path, vae: Path, plan: DemoBudget, seed: int, progress: boo
 def _cache(data: Path, vae: Path, cache: Path) -> None:
     from .data.lerobot import LeRobotDataset
     from .models.config import get_preset
-    from .models.vae import VideoVAE
-    from .train.caches import build_latent_cache, build_text_cache
+    from .train.caches import build_caches
 
     config = get_preset("tiny")
-    config = config.replace(vae=dataclasses.replace(config.vae, pretrained=str(vae)))
-    dataset = LeRobotDataset(data)
-    build_latent_cache(dataset, config, VideoVAE(config.vae), cache / "latents")
-    build_text_cache(dataset, config, cache)
+    build_caches(LeRobotDataset(data), config.replace(vae=dataclasses.replace(config.vae, pretrained=str(vae))), cache)
 
 
 def _finished(run_dir: Path, plan: DemoBudget) -> bool:

@@ -521,3 +521,12 @@ def build_text_cache(
     for i in range(0, len(tasks), batch_size):
         cached.encode(tasks[i : i + batch_size])
     return directory
+
+
+def build_caches(
+    dataset: LeRobotDataset, config: EnfoldConfig, output: str | Path, batch_size: int = 16
+) -> tuple[Path, Path]:
+    """Both caches training reads: the frozen `config.vae`'s latents at `<output>/latents/` and the instruction
+    embeddings at `<output>/text/`; returns their directories (for --latent-cache and --text-cache)."""
+    latents = build_latent_cache(dataset, config, VideoVAE(config.vae), Path(output) / "latents", batch_size=batch_size)
+    return latents, build_text_cache(dataset, config, output)
