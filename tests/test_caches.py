@@ -133,7 +133,7 @@ def test_another_vae_is_refused(built, tiny_config):
 
 @pytest.mark.parametrize(
     ("change", "cause"),
-    [({"video_stride": 2}, r"video_stride changed: 4 -> 2"), ({"video_future_frames": 16}, r"video_future_frames")],
+    [({"video_stride": 8}, r"video_stride changed: 16 -> 8"), ({"video_future_frames": 64}, r"video_future_frames")],
 )
 def test_another_clip_geometry_is_refused(built, tiny_config, change, cause):
     dataset, path, _ = built

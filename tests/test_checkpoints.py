@@ -77,3 +77,26 @@ def test_missing_or_corrupt_checkpoint(tmp_path, tiny_model):
     (tmp_path / "c" / "config.json").write_text("{not json")
     with pytest.raises(ValueError, match=r"config\.json: not valid JSON"):
         Enfold.from_pretrained(tmp_path / "c")
+
+
+def test_checkpoints_of_another_format_are_refused_by_name(tiny_model, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    from enfold.train.checkpoint import CheckpointError, load_training_state
+
+    directory = tiny_model.save_pretrained(tmp_path / "old", components=CONTROL)
+    weights = directory / enfold_module.WEIGHTS_NAME
+    with safe_open(weights, framework="pt") as f:
+        assert f.metadata()["format"] == enfold_module.FORMAT_VERSION == "enfold-2"
+    # an enfold-1 export: z went through encoder.z_proj / z_norm, and its config had encoder.z_dim
+    tensors = load_file(weights)
+    tensors["encoder.z_proj.weight"] = torch.zeros(64, 64)
+    save_file(tensors, weights, metadata={"format": "enfold-1", "components": json.dumps(list(CONTROL))})
+    config = json.loads((directory / "config.json").read_text())
+    config["encoder"]["z_dim"] = 64
+    (directory / "config.json").write_text(json.dumps(config))
+    message = r"format 'enfold-1' \(z went through a frozen random projection.*reads 'enfold-2': train it again"
+    with pytest.raises(enfold_module.CheckpointFormatError, match=message):
+        Enfold.from_pretrained(directory)
+    with pytest.raises(CheckpointError, match=r"cannot resume from .*format 'enfold-1'"):
+        load_training_state(directory, tiny_model, None, None)

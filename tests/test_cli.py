@@ -36,7 +36,7 @@ def test_info_command_prints_every_component(capsys):
     assert main(["info", "--preset", "paper-libero", "--json"]) == 0
     row = json.loads(capsys.readouterr().out)
     assert row["preset"] == "paper-libero"
-    assert row["parameters"]["generator G z projection (R2G)"] == 1024 * 1024 + 1024
+    assert row["parameters"]["generator G z projection (R2G)"] == 1280 * 1024 + 1024  # z at DINOv3's width
 
 
 def test_console_script():

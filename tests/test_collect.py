@@ -15,6 +15,7 @@ import pytest
 from enfold.cli import main
 from enfold.data.lerobot import DatasetError, LeRobotDataset
 from enfold.envs.collect import SEEDS_PER_TASK
+from enfold.envs.metaworld import MetaWorldConfig, MetaWorldEnv
 
 
 def test_collect_writes_a_lerobot_dataset_of_expert_demos(tmp_path, capsys):
@@ -54,8 +55,17 @@ def test_collect_writes_a_lerobot_dataset_of_expert_demos(tmp_path, capsys):
     assert seeds[:2] == [0, 1] and seeds[2:] == [button * SEEDS_PER_TASK, button * SEEDS_PER_TASK + 1]
     assert all(e["first_success"] is not None for e in sidecar["episodes"])
     assert sidecar["demos_kept"] == 4
+    # the benchmark's camera and lossless video by default, recorded for evaluation and in LeRobot's info.json
+    assert sidecar["env_config"]["scene_fovy"] == 40.0 and sidecar["env_config"]["render_scale"] == 1
+    assert sidecar["video"] == {"vcodec": "h264", "crf": 0, "pix_fmt": "yuv444p"}
+    assert ds.features["observation.images.scene"]["info"]["video.pix_fmt"] == "yuv444p"
+    with MetaWorldEnv("reach-v3", MetaWorldConfig(image_size=(48, 64))) as env:  # what evaluation renders
+        rendered = env.reset(seed=0)["views"]
+    for view in ("scene", "gripper"):
+        decoded = ds.camera_frames(f"observation.images.{view}", 0, [0])[0].astype(int)
+        assert np.abs(decoded - rendered[view]).max() <= 2  # only RGB<->YUV rounding (crf 30 4:2:0: up to ~180)
     assert main(["collect", "--output", str(tmp_path / "other"), "--tasks", "not-a-task"]) == 2
-    assert "unknown MT10 tasks ['not-a-task']" in capsys.readouterr().err
+    assert "unknown MetaWorld tasks ['not-a-task']" in capsys.readouterr().err
     assert main(["collect", "--output", str(out), "--tasks", "reach-v3"]) == 2  # refuses to overwrite
     assert "already exists" in capsys.readouterr().err
 

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import pytest
 
-from enfold.models.config import PRESETS, EnfoldConfig
+from enfold.models.config import PRESETS, EnfoldConfig, apply_overrides, get_preset
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -39,3 +39,30 @@ def test_tiny_keeps_every_mechanism():
     assert len(tiny.generator.tap_layers) == 4 and tiny.generator.tap_layers[-1] == tiny.generator.num_layers - 1
     assert 0 < tiny.encoder.text_insert_layer < tiny.encoder.num_layers
     assert tiny.latent_frames == 3 and len(tiny.views) == 2
+
+
+def test_overrides_are_typed_and_checked():
+    base = get_preset("tiny")
+    config = apply_overrides(
+        base,
+        ["encoder.stem=conv", "encoder.stem_channels=[8, 16, 32]", "action_head.num_layers=4", "loss.lambda_r2g=2",
+         "vae.pretrained=/some/dir", "generator.pretrained=null", "training.random_shift=4"],
+    )  # fmt: skip
+    assert config.encoder.stem == "conv" and config.encoder.stem_channels == (8, 16, 32)
+    assert config.action_head.num_layers == 4 and config.loss.lambda_r2g == 2.0
+    assert isinstance(config.loss.lambda_r2g, float) and config.training.random_shift == 4
+    assert config.vae.pretrained == "/some/dir" and config.generator.pretrained is None
+    assert apply_overrides(base, []) == base
+    bad = {
+        "encoder.stemm=conv": r"unknown config key 'encoder.stemm'; did you mean encoder.stem",
+        "action_head.num_layers=four": r"'action_head.num_layers' takes int, got 'four'",
+        "action_head.num_layers=2.5": r"takes int, got 2.5",
+        "encoder.stem_channels=3": r"takes tuple\[int, ...\]",
+        "encoder=3": r"'encoder' takes EncoderConfig",
+        "views=[]": r"unknown config key 'views'",
+        "loss": r"not of the form dotted.key=value",
+        "encoder.stem=pixels": r"encoder.stem must be 'patch' or 'conv'",  # the config's own validation still runs
+    }
+    for assignment, match in bad.items():
+        with pytest.raises(ValueError, match=match):
+            apply_overrides(base, [assignment])

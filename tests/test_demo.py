@@ -20,7 +20,12 @@ def demo(tmp_path_factory):
 def test_every_stage_ran_and_report_is_complete(demo):
     output, report, messages = demo
     stages = json.loads((output / STAGE_LOG).read_text())
-    assert {"collect", "vae", "cache", *RUNS, *(f"eval {r}" for r in RUNS), "imagine"} <= set(stages)
+    expected = {"collect", "pool", "vae", "cache", "pool cache", "warmup", *RUNS, *(f"eval {r}" for r in RUNS)}
+    assert expected | {"imagine"} <= set(stages)
+    # Enfold's generator started from the warmed-up teacher (the warm-up's weights, then joint training's)
+    run_config = json.loads((output / "enfold" / "run_config.json").read_text())
+    assert run_config["train"]["init_from"].endswith("warmup/checkpoints/step-000002")
+    assert json.loads((output / "warmup" / "run_config.json").read_text())["train"]["dataset"].endswith("pool")
     assert all(not e["reused"] and e["seconds"] > 0 for e in stages.values())
     text = report.read_text()
     for run in RUNS:

@@ -112,13 +112,15 @@ class _ScriptedEnv:
         return {"views": {"cam": np.full((4, 4, 3), self.steps, np.uint8)}, "state": np.zeros(2, np.float32)}
 
     def reset(self, seed: int) -> dict:
-        self.steps, self.actions = 0, []
+        self.steps, self.actions, self.rendered = 0, [], []
         return self._obs()
 
-    def step(self, action):
+    def step(self, action, render=True):
         self.steps += 1
         self.actions.append(np.array(action))
-        return self._obs(), 0.0, False, False, {"success": self.steps == self.succeed_at}
+        self.rendered.append(render)
+        obs = self._obs() if render else {"views": {}, "state": np.zeros(2, np.float32)}
+        return obs, 0.0, False, False, {"success": self.steps == self.succeed_at}
 
     def close(self) -> None:
         pass
@@ -150,12 +152,15 @@ def test_loop_executes_the_first_k_actions_of_each_chunk_and_stops_at_success():
     assert policy.observed_steps == [0, 10, 20]  # each chunk from the latest observation
     assert [tuple(a) for a in env.actions] == [(c, p) for c in range(3) for p in range(10)][:23]
     assert len(frames) == 24 and [int(f["cam"][0, 0, 0]) for f in frames] == list(range(24))
+    assert all(env.rendered)  # a recorded video needs every frame
     assert record.model_ms == [1.0] * 3 and record.wall_ms == [2.0] * 3
 
     env, policy = _ScriptedEnv(succeed_at=None), _CountingPolicy()
     record = run_episode(policy, env, seed=0, replan=4, max_steps=10)
     assert not record.success and record.length == 10 and policy.observed_steps == [0, 4, 8]
     assert [tuple(a) for a in env.actions][-2:] == [(2, 0), (2, 1)]  # the step limit cuts the last chunk short
+    # without a video only the observation after each chunk's last action is rendered (the one the policy reads)
+    assert [i + 1 for i, rendered in enumerate(env.rendered) if rendered] == [4, 8]
 
 
 def test_view_mismatch_names_both_sides():
@@ -329,3 +334,21 @@ def test_libero_checks_the_checkpoint_against_its_environment(control):
     with pytest.raises(EvalSetupError, match=r"does not fit libero: its views \['scene', 'gripper'\].*'front'") as info:
         evaluate(control, env="libero", tasks=["libero_goal"], workers=0, progress=False)
     assert "state_dim 4 vs libero's 8" in str(info.value) and "action_dim 4 vs libero's 7" in str(info.value)
+
+
+def test_evaluation_renders_what_the_training_data_showed(control, tmp_path):
+    """The export's env_config.json (copied from the dataset's collection record by training) sets the camera."""
+    config = get_preset("tiny")
+    bench = closed_loop._benchmark("metaworld-mt10", config, control, None, None)
+    assert bench.factory.settings["scene_fovy"] == MetaWorldConfig().scene_fovy  # no record: the benchmark's
+    recorded = tmp_path / "control"
+    shutil.copytree(control, recorded)
+    (recorded / "env_config.json").write_text(
+        json.dumps({"benchmark": "metaworld-mt10", "config": {"scene_fovy": None, "render_scale": 2, "views": ["x"]}})
+    )
+    settings = closed_loop._benchmark("metaworld-mt10", config, recorded, 50, None).factory.settings
+    assert settings["scene_fovy"] is None and settings["render_scale"] == 2  # as collected
+    assert settings["views"] == ["scene", "gripper"] and settings["max_episode_steps"] == 50  # this run's own
+    (recorded / "env_config.json").write_text("{not json")
+    with pytest.raises(ValueError, match=r"env_config\.json: not valid JSON"):
+        closed_loop._benchmark("metaworld-mt10", config, recorded, None, None)

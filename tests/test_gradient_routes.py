@@ -2,11 +2,36 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 
 import enfold.models.enfold as enfold_module
 from conftest import CallCounter
+from enfold import Enfold
+from enfold.models.config import VARIANTS
+
+LOSSES = ("g2r", "r2g", "action")
+
+# variant -> component -> the losses whose gradient must reach every trainable parameter of it, and no other
+ROUTES = {
+    "multi-level": {"encoder": {"g2r"}, "prediction_head": {"g2r"}, "generator": {"r2g"}, "action_head": {"action"}},
+    "single-level": {"encoder": {"g2r"}, "prediction_head": {"g2r"}, "generator": {"r2g"}, "action_head": {"action"}},
+    "video-only": {"encoder": {"g2r"}, "prediction_head": {"g2r"}, "generator": {"r2g"}, "action_head": {"action"}},
+    "future-pixels": {"encoder": {"g2r"}, "prediction_head": {"g2r"}, "action_head": {"action"}},
+    "action-only": {"encoder": {"action"}, "action_head": {"action"}},
+}
+# the only parameters that may be frozen: the VAE, DINOv3's mask token (masked-image pretraining only) and its final
+# norm where z is read only detached (no loss reaches it: pretrained as loaded, or a fresh LayerNorm's identity)
+FROZEN = {
+    variant: (
+        "vae.",
+        "encoder.vit.embeddings.mask_token",
+        *(("encoder.vit.norm.",) if variant != "action-only" else ()),
+    )
+    for variant in VARIANTS
+}
 
 
 def _grad_norms(module: torch.nn.Module) -> float:
@@ -25,6 +50,31 @@ def _components(model):
         "action_head": model.action_head,
         "vae": model.vae,
     }
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_every_parameter_is_trained_by_exactly_its_route(tiny_config, tiny_batch, text_encoder, variant):
+    assert set(ROUTES) == set(VARIANTS)
+    config = tiny_config.replace(loss=dataclasses.replace(tiny_config.loss, variant=variant))
+    torch.manual_seed(0)
+    model = Enfold(config, text_encoder=text_encoder)
+    reached: dict[str, set[str]] = {name: set() for name, p in model.named_parameters() if p.requires_grad}
+    for loss_name in LOSSES:
+        model.zero_grad(set_to_none=True)
+        loss = getattr(model.compute_losses(tiny_batch, generator=torch.Generator().manual_seed(0)), loss_name)
+        if loss.requires_grad:
+            loss.backward()
+        for name, p in model.named_parameters():
+            if p.grad is not None and p.grad.abs().sum() > 0:
+                assert p.requires_grad, f"{variant}: frozen {name} received {loss_name} gradient"
+                reached[name].add(loss_name)
+    wrong = {name: sorted(losses) for name, losses in reached.items() if losses != ROUTES[variant][name.split(".")[0]]}
+    assert not wrong, f"{variant}: parameters reached by other losses than their route's: {wrong}"
+    frozen = [name for name, p in model.named_parameters() if not p.requires_grad]
+    unexpected = [name for name in frozen if not name.startswith(FROZEN[variant])]
+    assert not unexpected, f"{variant}: frozen parameters outside the listed ones: {unexpected}"
+    assert any(name.startswith("vae.") for name in frozen) == model.config.uses_generator
+    assert all(not p.requires_grad for p in text_encoder.parameters())
 
 
 @pytest.mark.parametrize(

@@ -61,6 +61,26 @@ def test_round_trip(tmp_path, vcodec):
     assert ds.stats["observation.images.scene"]["mean"].shape == (3, 1, 1)
 
 
+def test_video_quality_settings(tmp_path):
+    from enfold.data.video import VideoEncoder, VideoReader
+
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (6, 32, 48, 3), dtype=np.uint8)  # noise: the hardest content for a codec
+    errors = {}
+    for crf, pix_fmt in ((0, "yuv444p"), (30, "yuv420p")):
+        path = tmp_path / f"{crf}-{pix_fmt}.mp4"
+        encoder = VideoEncoder(path, 10, 32, 48, crf=crf, pix_fmt=pix_fmt)
+        encoder.write(frames)
+        encoder.close()
+        decoded = VideoReader(path).frames_at(np.arange(6) / 10)
+        errors[pix_fmt] = np.abs(decoded.astype(int) - frames).max()
+    assert errors["yuv444p"] <= 3 < 60 < errors["yuv420p"]  # lossless up to RGB<->YUV rounding
+    for bad, match in (({"pix_fmt": "rgb48"}, "pixel format"), ({"crf": 99}, "crf 99"), ({"vcodec": "x"}, "codec")):
+        with pytest.raises(ValueError, match=match):
+            LeRobotWriter(tmp_path / "never", fps=10, features=TINY_FEATURES, **bad)
+    assert not (tmp_path / "never").exists() and not (tmp_path / "never.incomplete").exists()
+
+
 def test_layout_follows_lerobot_v3(tmp_path):
     write_synthetic_dataset(tmp_path / "ds")
     root = tmp_path / "ds"

@@ -46,7 +46,7 @@ def test_config_rejects_bad_values():
             MetaWorldConfig(**bad)
     with pytest.raises(ValueError):
         MetaWorldConfig(max_episode_steps=0)
-    with pytest.raises(ValueError, match="unknown MT10 task"):
+    with pytest.raises(ValueError, match="unknown MetaWorld task"):
         MetaWorldEnv("reach-v2")
 
 
@@ -205,3 +205,52 @@ def test_headless_gl_probes_this_machine():
     backend = metaworld_env.GL_BACKEND
     if backend in rendering.HEADLESS_BACKENDS:
         assert rendering._PROBES[backend]() is None
+
+
+def test_scene_camera_zoom_and_supersampling():
+    wide = MetaWorldConfig(image_size=(32, 32), scene_fovy=None)
+    with MetaWorldEnv("push-v3", wide) as env:
+        assert env.model.cam_fovy[env._camera_ids["scene"]] == 60.0  # MetaWorld's own corner4
+        wide_view = env.reset(seed=3)["views"]["scene"]
+    with MetaWorldEnv("push-v3", MetaWorldConfig(image_size=(64, 64))) as env:  # the default zoom, 2x the size
+        assert MetaWorldConfig().scene_fovy == 40.0 and env.model.cam_fovy[env._camera_ids["scene"]] == 40.0
+        large = env.reset(seed=3)["views"]
+    with MetaWorldEnv("push-v3", MetaWorldConfig(image_size=(32, 32), render_scale=2)) as env:
+        small = env.reset(seed=3)["views"]
+    assert not np.array_equal(wide_view, small["scene"])  # the zoom changes the picture
+    for view in VIEW_NAMES:  # rendered at 2x and box-filtered: the mean of each 2x2 block, rounded
+        expected = (large[view].reshape(32, 2, 32, 2, 3).astype(np.float32).mean(axis=(1, 3)) + 0.5).astype(np.uint8)
+        assert small[view].shape == (32, 32, 3) and np.array_equal(small[view], expected), view
+    with pytest.raises(ValueError, match="render_scale"):
+        MetaWorldConfig(render_scale=0)
+    with pytest.raises(ValueError, match="scene_fovy"):
+        MetaWorldConfig(scene_fovy=0.0)
+    assert MetaWorldConfig.from_dict({"scene_fovy": None, "image_size": [8, 8]}).image_size == (8, 8)
+    with pytest.raises(ValueError, match="unknown MetaWorldConfig keys \\['zoom'\\]"):
+        MetaWorldConfig.from_dict({"zoom": 2})
+
+
+def test_step_without_rendering_keeps_the_simulation():
+    action = np.array([0.5, -0.2, 0.1, 1.0], dtype=np.float32)
+    with MetaWorldEnv("reach-v3", MetaWorldConfig(image_size=(16, 16))) as env:
+        env.reset(seed=5)
+        skipped = [env.step(action, render=False)[0] for _ in range(3)]
+        rendered_after_skips = env.step(action)[0]
+        env.reset(seed=5)
+        full = [env.step(action)[0] for _ in range(4)]
+    assert all(obs["views"] == {} for obs in skipped)
+    for a, b in zip([*skipped, rendered_after_skips], full, strict=True):
+        np.testing.assert_array_equal(a["raw"], b["raw"])  # the simulation does not depend on rendering
+    for view in VIEW_NAMES:
+        np.testing.assert_array_equal(rendered_after_skips["views"][view], full[-1]["views"][view])
+
+
+def test_every_metaworld_task_has_an_instruction_and_an_expert():
+    from enfold.envs.metaworld import ALL_TASKS, EXPERTS
+
+    assert len(ALL_TASKS) == 50 and list(ALL_TASKS)[:10] == list(MT10_TASKS) and set(EXPERTS) == set(ALL_TASKS)
+    assert ALL_TASKS["peg-unplug-side-v3"] == "peg unplug side"
+    episode = rollout_expert("reach-wall-v3", seed=0, config=MetaWorldConfig(image_size=(16, 16)))
+    assert episode.success and episode.instruction == "reach wall"
+    with pytest.raises(ValueError, match="unknown MetaWorld task 'nope-v3'"):
+        MetaWorldEnv("nope-v3")

@@ -3,15 +3,19 @@ cached context against one masked pass, the encoder's text insertion and taps.""
 
 from __future__ import annotations
 
+import dataclasses
 import types
 
+import pytest
 import torch
 import torch.nn.functional as F
 from diffusers.models.transformers import transformer_cosmos
 
 from conftest import CallCounter
 from enfold.models.action_head import ActionHead
-from enfold.models.config import ActionHeadConfig
+from enfold.models.config import ActionHeadConfig, get_preset
+from enfold.models.encoder import ConvStem
+from enfold.models.enfold import Enfold
 from enfold.models.layers import apply_rope
 
 
@@ -45,7 +49,7 @@ def test_generator_forward_matches_diffusers(tiny_model, monkeypatch):
     assert torch.allclose(ours.velocity, theirs, atol=1e-5)
     assert len(ours.taps) == len(tiny_model.config.generator.tap_layers)
     # z tokens do change the generator's output (R2G conditioning is live)
-    z = torch.randn(b, 4, tiny_model.config.encoder.z_dim)
+    z = torch.randn(b, 4, tiny_model.config.encoder.hidden_size)
     assert not torch.allclose(gen(latents, frame_sigmas, condition, text, text_mask, z).velocity, ours.velocity)
 
 
@@ -111,7 +115,7 @@ def test_encoder_inserts_text_and_taps_every_level(tiny_model, text_encoder):
     a = encoder(canvas, feats.pooled[:1])
     per_block_a, outputs[:] = list(outputs), []
     b = encoder(canvas, feats.pooled[1:])
-    assert a.z.shape == (1, n, config.encoder.z_dim)
+    assert a.z.shape == (1, n, config.encoder.hidden_size)
     assert a.multi_level.shape == (1, n, config.multi_level_dim)
     # blocks before the insertion layer are blind to the instruction, blocks from it on are not
     for index, (out_a, out_b) in enumerate(zip(per_block_a, outputs, strict=True)):
@@ -119,4 +123,27 @@ def test_encoder_inserts_text_and_taps_every_level(tiny_model, text_encoder):
     # the multi-level tokens are the LayerNormed concatenation of the tapped blocks' patch tokens
     taps = torch.cat([per_block_a[i] for i in config.encoder.tap_layers], dim=-1)
     assert torch.allclose(a.multi_level, encoder.multi_level_norm(taps))
+    # z is the final block's patch tokens after DINOv3's own final norm: no layer in between
+    assert torch.allclose(a.z, encoder.vit.norm(per_block_a[-1]), atol=1e-6)
     assert not torch.allclose(a.z, b.z)
+
+
+def test_conv_stem_replaces_the_patch_embedding_and_keeps_the_token_grid(text_encoder):
+    base = get_preset("tiny")
+    config = base.replace(encoder=dataclasses.replace(base.encoder, stem="conv", stem_channels=(8, 16, 32)))
+    encoder = Enfold(config, components=("encoder", "action_head")).encoder
+    stem = encoder.vit.embeddings.patch_embeddings
+    assert isinstance(stem, ConvStem) and [m.stride for m in stem if isinstance(m, torch.nn.Conv2d)] == [
+        (2, 2),
+        (2, 2),
+        (2, 2),
+        (1, 1),
+    ]
+    canvas = torch.rand(2, 3, *config.canvas_size)
+    out = encoder(canvas, text_encoder.encode(["open the drawer"] * 2).pooled)
+    n = config.encoder_grid[0] * config.encoder_grid[1]
+    assert out.z.shape == (2, n, config.encoder.hidden_size)
+    out.multi_level.sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in stem.parameters())
+    with pytest.raises(ValueError, match=r"log2\(8\) channels, got encoder.stem_channels \[8, 16\]"):
+        base.replace(encoder=dataclasses.replace(base.encoder, stem="conv", stem_channels=(8, 16)))

@@ -98,6 +98,29 @@ def test_ema_is_what_the_control_export_holds_and_survives_resume(dataset, tmp_p
         plot_run(run)
 
 
+def test_generator_warmup_trains_only_the_teacher_and_joint_training_starts_from_it(dataset, tmp_path):
+    from enfold.train.trainer import _init_generator_from, model_config
+
+    warm = train(_config(dataset, tmp_path / "warm", stage="generator-warmup", steps=3, save_every=3))
+    assert warm.first["g2r"] == warm.first["action"] == 0.0 < warm.first["r2g"]  # nothing but the generator ran
+    saved = _weights(tmp_path / "warm", 3)
+    assert not any(k.startswith("generator.z_proj") for k in saved)  # the video-only generator has no z projection
+    optimizer = torch.load(tmp_path / "warm/checkpoints/step-000003/training_state/optimizer.pt", weights_only=True)
+    torch.manual_seed(0)
+    joint_config = model_config(_config(dataset, tmp_path / "joint"))
+    fresh = Enfold(joint_config)
+    generator_tensors = [p for n, p in fresh.named_parameters() if n.startswith("generator.transformer.")]
+    assert len(optimizer["state"]) == len(generator_tensors)  # the optimizer held the generator's weights only
+    _init_generator_from(fresh, tmp_path / "warm/checkpoints/step-000003")
+    loaded = fresh.state_dict()
+    assert all(torch.equal(loaded[k], v) for k, v in saved.items() if k.startswith(("generator.", "vae.")))
+    assert fresh.generator.z_proj is not None  # joint training's R2G projection starts from its initialisation
+    joint = train(_config(dataset, tmp_path / "joint", init_from=str(tmp_path / "warm/checkpoints/step-000003")))
+    assert joint.steps == 6 and joint.first["g2r"] > 0 and joint.first["action"] > 0
+    with pytest.raises(CheckpointError, match=r"no model\.safetensors"):
+        train(_config(dataset, tmp_path / "bad", init_from=str(tmp_path)))
+
+
 def test_existing_run_needs_resume_and_resume_needs_a_checkpoint(dataset, tmp_path):
     train(_config(dataset, tmp_path / "run", steps=3))
     with pytest.raises(FileExistsError, match="pass --resume"):

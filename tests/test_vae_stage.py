@@ -152,3 +152,33 @@ def test_bad_arguments(dataset, tmp_path):
     with pytest.raises(ValueError, match="unknown preset"):
         train_vae(dataset, tmp_path / "vae", preset="nope", steps=1, **FAST)
     assert not (tmp_path / "vae").exists() and not (tmp_path / "vae.incomplete").exists()
+
+
+def test_single_frame_convolutions_compute_what_wans_do():
+    from diffusers import AutoencoderKLWan
+
+    from enfold.models.vae import SingleFrameCausalConv3d
+
+    config = get_preset("tiny").vae
+    ours = wan_vae(config)
+    theirs = AutoencoderKLWan(**{k: v for k, v in ours.config.items() if not k.startswith("_")})
+    theirs.load_state_dict(ours.state_dict())
+    assert any(type(m) is SingleFrameCausalConv3d for m in ours.modules())
+    assert not any(type(m) is SingleFrameCausalConv3d for m in theirs.modules())
+    torch.manual_seed(0)
+    with torch.no_grad():  # random (not inflated) weights: every temporal slice would matter if it met data
+        for p in ours.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        theirs.load_state_dict(ours.state_dict())
+    for frames in (1, 9):  # an image (the 2D path everywhere), a clip (the first frame 2D, the rest 3D with cache)
+        x = torch.rand(2, 3, frames, 32, 32) * 2 - 1
+        out_ours, out_theirs = (m.decode(m.encode(x).latent_dist.mode()).sample for m in (ours, theirs))
+        assert torch.allclose(out_ours, out_theirs, atol=1e-5), frames
+    image = torch.rand(2, 3, 1, 32, 32) * 2 - 1
+    for model in (ours, theirs):
+        model.zero_grad()
+        model.decode(model.encode(image).latent_dist.mode()).sample.square().mean().backward()
+    pairs = list(zip(ours.parameters(), theirs.parameters(), strict=True))
+    assert [a.grad is None for a, _ in pairs] == [b.grad is None for _, b in pairs]  # e.g. the unused time convs
+    worst = max((a.grad - b.grad).abs().max().item() for a, b in pairs if a.grad is not None)
+    assert worst < 1e-5

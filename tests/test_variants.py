@@ -30,13 +30,15 @@ def test_action_only_trains_the_encoder_through_the_action_loss(tiny_config, tin
 
 def test_video_only_generator_never_sees_z(tiny_config, tiny_batch, text_encoder):
     model = Enfold(_variant(tiny_config, "video-only"), text_encoder=text_encoder)
-    calls = []
-    model.generator.z_proj.register_forward_hook(lambda *_: calls.append(1))
+    assert model.generator.z_proj is None  # built without a z projection: nothing of it can stay frozen or unused
+    assert not any(name.startswith("generator.z_proj") for name in model.state_dict())
     losses = model.compute_losses(tiny_batch)
-    assert not calls
     losses.total.backward()
-    assert _has_grad(model.generator.transformer) and not _has_grad(model.generator.z_proj)
-    assert _has_grad(model.encoder)
+    assert _has_grad(model.generator.transformer) and _has_grad(model.encoder)
+    latents = torch.zeros(1, tiny_config.vae.z_dim, 3, 8, 16)
+    with pytest.raises(ValueError, match="video-only"):
+        model.generator(latents, torch.ones(1, 3), torch.zeros(1, 1, 3, 8, 16), torch.zeros(1, 2, 384),
+                        torch.ones(1, 2, dtype=torch.bool), torch.zeros(1, 4, 64))  # fmt: skip
 
 
 def test_single_level_target_is_one_block(tiny_config, tiny_batch, text_encoder):

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from .models.config import PRESETS, get_preset
+from .models.config import PRESETS, apply_overrides, get_preset
 
 
 def _info(args: argparse.Namespace) -> int:
@@ -42,6 +42,11 @@ def _convert(args: argparse.Namespace) -> int:
     return 0
 
 
+def _given(args: argparse.Namespace, *names: str) -> dict:
+    """The named options the user set (None: unset), so the library's defaults stay the only defaults."""
+    return {name: getattr(args, name) for name in names if getattr(args, name) is not None}
+
+
 def _collect(args: argparse.Namespace) -> int:
     from .envs.collect import collect_metaworld
 
@@ -55,6 +60,8 @@ def _collect(args: argparse.Namespace) -> int:
         seed=args.seed,
         workers=args.workers,
         vcodec=args.vcodec,
+        **_given(args, "crf", "pix_fmt", "render_scale"),
+        **({} if args.scene_fovy is None else {"scene_fovy": args.scene_fovy or None}),
     )
     print(
         f"wrote {report.output}: {report.demos_kept} demos kept, {report.demos_dropped} dropped (failed), "
@@ -67,7 +74,8 @@ def _train(args: argparse.Namespace) -> int:
     from .train.trainer import TrainConfig, train
 
     fields = {f for f in TrainConfig.__dataclass_fields__}
-    config = TrainConfig(**{k: v for k, v in vars(args).items() if k in fields and v is not None})
+    given = {k: v for k, v in vars(args).items() if k in fields and v is not None}
+    config = TrainConfig(**given, overrides=tuple(args.set or ()))
     result = train(config)
     if result.control is not None:  # the main process reports
         losses = ", ".join(
@@ -87,7 +95,7 @@ def _cache(args: argparse.Namespace) -> int:
     from .data.lerobot import LeRobotDataset
     from .train.caches import build_caches
 
-    config = get_preset(args.preset)
+    config = apply_overrides(get_preset(args.preset), args.set or ())
     if args.vae:
         config = config.replace(vae=dataclasses.replace(config.vae, pretrained=args.vae))
     latents, text = build_caches(LeRobotDataset(args.dataset), config, args.output, batch_size=args.batch_size)
@@ -100,9 +108,8 @@ def _train_vae(args: argparse.Namespace) -> int:
 
     options = ("image_steps", "steps", "image_batch_size", "batch_size", "learning_rate", "kl_weight")
     given = {k: getattr(args, k) for k in options if getattr(args, k) is not None}  # else train_vae's defaults
-    report = train_vae(
-        args.dataset, args.output, preset=args.preset, seed=args.seed, num_workers=args.num_workers, **given
-    )
+    config = apply_overrides(get_preset(args.preset), args.set or ())
+    report = train_vae(args.dataset, args.output, preset=config, seed=args.seed, num_workers=args.num_workers, **given)
     print(
         f"wrote {report.output}: PSNR {report.psnr_before:.1f} -> {report.psnr_after:.1f} dB on {report.eval_clips} "
         f"{report.eval_split} clips, {report.wall_seconds:.0f} s; train with --vae {report.output}"
@@ -122,6 +129,16 @@ def _plot_run(args: argparse.Namespace) -> int:
 
     print(plot_run(args.run_dir, args.output))
     return 0
+
+
+def _add_set(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="change one field of the preset, e.g. --set encoder.stem=conv --set action_head.num_layers=4 "
+        "(JSON values; repeatable)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -151,6 +168,12 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--seed", type=int, default=0, help="offset of the collection seeds")
     collect.add_argument("--workers", type=int, default=2, help="rollout processes")
     collect.add_argument("--vcodec", default="h264", choices=["h264", "av1"])
+    collect.add_argument("--crf", type=int, help="video quality (default 0: lossless H.264; LeRobot's is 30)")
+    collect.add_argument("--pix-fmt", choices=["yuv444p", "yuv420p"], help="chroma subsampling (default yuv444p)")
+    collect.add_argument(
+        "--scene-fovy", type=float, help="scene camera's vertical field of view (default 40 degrees; 0: MetaWorld's 60)"
+    )
+    collect.add_argument("--render-scale", type=int, help="render k times larger and box-filter down (default 1)")
     collect.set_defaults(func=_collect)
 
     train = sub.add_parser("train", help="train Enfold on a LeRobot dataset (accelerate launch / torchrun for many)")
@@ -186,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--resume", action="store_true", default=None)
     train.add_argument("--stop-after", type=int, help="end this invocation after N steps (continue with --resume)")
     train.add_argument("--wandb-project", help="log to Weights & Biases (off unless given)")
+    _add_set(train)
     train.set_defaults(func=_train)
 
     cache = sub.add_parser("cache", help="precompute the frozen VAE's clip latents and the instruction embeddings")
@@ -194,6 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
     cache.add_argument("--output", required=True, help="cache directory (latents/ and text/ inside)")
     cache.add_argument("--vae", help="the VAE directory training will use; default: the preset's")
     cache.add_argument("--batch-size", type=int, default=16)
+    _add_set(cache)
     cache.set_defaults(func=_cache)
 
     vae = sub.add_parser("train-vae", help="train the preset's video VAE on a dataset (for presets without one)")
@@ -208,6 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     vae.add_argument("--kl-weight", type=float)
     vae.add_argument("--seed", type=int, default=0)
     vae.add_argument("--num-workers", type=int, default=0)
+    _add_set(vae)
     vae.set_defaults(func=_train_vae)
 
     plot = sub.add_parser("plot-run", help="draw a run's loss curves to PNG")

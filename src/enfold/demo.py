@@ -4,13 +4,18 @@ Stages, each a library call that is also its own command, each written atomicall
 output, so that re-running the demo reuses every finished stage (and resumes an interrupted training run):
 
   1. collect      scripted-expert demonstrations (``enfold collect``)                       -> data/
-  2. vae          the tiny Wan VAE trained on the dataset's frames (``enfold train-vae``)    -> vae/
-  3. cache        frozen-VAE clip latents and instruction embeddings (``enfold cache``)      -> cache/
-  4. enfold       tiny Enfold: G2R + R2G + detached action head (``enfold train``)           -> enfold/
-  5. action-only  the same budget and seeds, action loss training the encoder (``--variant``) -> action-only/
-  6. eval         closed-loop MT10 evaluation of both control exports (``enfold eval``)      -> eval/<run>/
-  7. imagine      imagined futures next to real ones, from the full Enfold checkpoint        -> imagination/
-  8. report       report.md: stage times, success table, loss curves, imagination strip
+  2. pool         more seeds of the same tasks, used as video only (the teacher's data)      -> pool/
+  3. vae          the tiny Wan VAE trained on the dataset's frames (``enfold train-vae``)    -> vae/
+  4. cache        frozen-VAE clip latents and instruction embeddings (``enfold cache``)      -> cache/, pool-cache/
+  5. warmup       the teacher's pretraining: the video-only generator on the pool and the    -> warmup/
+                  demonstrations' video (``enfold train --stage generator-warmup``)
+  6. enfold       tiny Enfold: G2R + R2G + detached action head, from the warmed-up teacher  -> enfold/
+  7. action-only  the same budget and seeds, action loss training the encoder (``--variant``) -> action-only/
+  8. eval         closed-loop MT10 evaluation of both control exports (``enfold eval``)      -> eval/<run>/
+  9. imagine      imagined futures next to real ones, from the full Enfold checkpoint        -> imagination/
+ 10. report       report.md: stage times, success table, loss curves, imagination strip
+
+Stages 2 and 5 run where the budget asks for them (``pool_demos_per_task``, ``warmup_steps_generator``).
 
 The budget (``DemoBudget``) sets the number of demonstrations, training steps and evaluation episodes; ``default`` is
 sized for about 20 minutes on 2 CPU cores, ``long`` for about 2 hours, ``smoke`` for tests.
@@ -27,7 +32,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-STAGES = ("collect", "vae", "cache", "enfold", "action-only", "eval", "imagine", "report")
+STAGES = ("collect", "pool", "vae", "cache", "warmup", "enfold", "action-only", "eval", "imagine", "report")
+POOL_SEED_OFFSET = 5_000  # the pool's seeds of task i start at i * SEEDS_PER_TASK + 5000, past the demonstrations
 RUNS = ("enfold", "action-only")  # the two policies trained and evaluated
 STAGE_LOG = "stages.json"
 
@@ -39,6 +45,7 @@ class DemoBudget:
     name: str
     tasks: tuple[str, ...] | None = None  # None: all ten MT10 tasks
     demos_per_task: int = 10
+    pool_demos_per_task: int = 0  # expert videos of other seeds for the teacher (their actions are never read)
     vae_image_steps: int = 300
     vae_clip_steps: int = 0
     vae_batch_size: int = 8
@@ -49,7 +56,8 @@ class DemoBudget:
     learning_rate: float = 1e-3
     warmup_steps: int = 100
     ema_decay: float | None = None  # EMA of the control weights (encoder + action head), exported for evaluation
-    episodes_per_task: int = 5
+    warmup_steps_generator: int = 0  # the teacher's pretraining before joint training (0: the teacher starts fresh)
+    episodes_per_task: int = 10
     max_episode_steps: int = 300
     replan_steps: int = 10
     imagine_windows: int = 4
@@ -71,6 +79,8 @@ BUDGETS: dict[str, DemoBudget] = {
         name="smoke",
         tasks=("reach-v3", "button-press-topdown-v3"),
         demos_per_task=2,
+        pool_demos_per_task=1,  # the teacher's pool and warm-up run too, so that the chain is tested
+        warmup_steps_generator=2,
         vae_image_steps=4,
         vae_batch_size=4,
         vae_eval_clips=2,
@@ -169,25 +179,35 @@ def run_demo(
         settings.write_text(json.dumps(wanted, indent=2) + "\n")
     log = _StageLog(output / STAGE_LOG)
     say(f"enfold demo: budget {plan.name!r} -> {output}")
-    data, vae, cache = output / "data", output / "vae", output / "cache"
+    data, pool, vae = output / "data", output / "pool", output / "vae"
 
-    log.run(
-        "collect",
-        data.is_dir,
-        lambda: collect_metaworld(
-            data,
-            demos_per_task=plan.demos_per_task,
-            tasks=plan.tasks,  # at MetaWorld's own step limit: the experts need up to 250 steps
-            seed=seed,
-            workers=plan.workers,
-        ),
-        say,
-    )
+    def collect(directory: Path, demos: int, offset: int) -> Callable[[], Any]:
+        return lambda: collect_metaworld(
+            directory, demos_per_task=demos, tasks=plan.tasks, seed=seed + offset, workers=plan.workers
+        )  # at MetaWorld's own step limit: the experts need up to 250 steps
+
+    log.run("collect", data.is_dir, collect(data, plan.demos_per_task, 0), say)
+    if plan.pool_demos_per_task:
+        log.run("pool", pool.is_dir, collect(pool, plan.pool_demos_per_task, POOL_SEED_OFFSET), say)
     log.run("vae", vae.is_dir, lambda: _train_vae(data, vae, plan, seed, progress), say)
-    log.run("cache", lambda: (cache / "latents" / "manifest.json").is_file(), lambda: _cache(data, vae, cache), say)
+    for name, dataset in (("cache", data), ("pool cache", pool if plan.pool_demos_per_task else None)):
+        if dataset is not None:
+            cache = output / _cache_dir(dataset)
+            done = cache / "latents" / "manifest.json"
+            log.run(name, done.is_file, lambda d=dataset, c=cache: _cache(d, vae, c), say)
+    if plan.warmup_steps_generator:
+        warm = output / "warmup"
+        log.run(
+            "warmup", lambda: _finished(warm, plan.warmup_steps_generator), lambda: _warmup(output, plan, seed), say
+        )
     for run in RUNS:
         run_dir = output / run
-        log.run(run, lambda r=run_dir: _finished(r, plan), lambda r=run_dir, v=run: _train(r, v, plan, seed), say)
+        log.run(
+            run,
+            lambda r=run_dir: _finished(r, plan.train_steps),
+            lambda r=run_dir, v=run: _train(r, v, plan, seed),
+            say,
+        )
     for run in RUNS:
         result = output / "eval" / run / "results.json"
         log.run(f"eval {run}", result.is_file, lambda v=run: _evaluate(output, v, plan, seed, progress), say)
@@ -225,7 +245,12 @@ def _cache(data: Path, vae: Path, cache: Path) -> None:
     build_caches(LeRobotDataset(data), config.replace(vae=dataclasses.replace(config.vae, pretrained=str(vae))), cache)
 
 
-def _finished(run_dir: Path, plan: DemoBudget) -> bool:
+def _cache_dir(dataset: Path) -> str:
+    """data/ -> cache/, pool/ -> pool-cache/ (relative to the demo's output)."""
+    return "cache" if dataset.name == "data" else f"{dataset.name}-cache"
+
+
+def _finished(run_dir: Path, steps: int) -> bool:
     """A run is finished when its control export exists and its last checkpoint is at the budget's step."""
     from .train.checkpoint import list_checkpoints
 
@@ -233,35 +258,69 @@ def _finished(run_dir: Path, plan: DemoBudget) -> bool:
     return (
         (run_dir / "control" / "norm_stats.json").is_file()
         and bool(checkpoints)
-        and checkpoints[-1].name == f"step-{plan.train_steps:06d}"
+        and checkpoints[-1].name == f"step-{steps:06d}"
+    )
+
+
+def _train_config(output: Path, run_dir: Path, dataset: str, steps: int, plan: DemoBudget, seed: int, **extra: Any):
+    from .train.checkpoint import list_checkpoints
+    from .train.trainer import TrainConfig
+
+    return TrainConfig(
+        dataset=str(output / dataset),
+        output=str(run_dir),
+        preset="tiny",
+        steps=steps,
+        batch_size=plan.batch_size,
+        learning_rate=plan.learning_rate,
+        warmup_steps=plan.warmup_steps,
+        seed=seed,
+        save_every=max(1, steps // 4),
+        keep_last=1,
+        log_every=max(1, min(25, steps // 10)),
+        vae=str(output / "vae"),
+        text_cache=str(output / "cache" / "text"),
+        frame_cache=str(output / "frames"),  # decoded once, shared by both policies (decoding is ~8% of a step)
+        resume=bool(list_checkpoints(run_dir)),  # an interrupted run continues where it stopped
+        **extra,
+    )
+
+
+def _warmup(output: Path, plan: DemoBudget, seed: int) -> None:
+    """The teacher's pretraining on the pool's video (the demonstrations' own video trains it in joint training)."""
+    from .train.trainer import train
+
+    dataset = "pool" if plan.pool_demos_per_task else "data"
+    latents = output / _cache_dir(output / dataset) / "latents"
+    steps = plan.warmup_steps_generator
+    train(
+        _train_config(
+            output, output / "warmup", dataset, steps, plan, seed, stage="generator-warmup", latent_cache=str(latents)
+        )
     )
 
 
 def _train(run_dir: Path, variant: str, plan: DemoBudget, seed: int) -> None:
     from .train.checkpoint import list_checkpoints
-    from .train.trainer import TrainConfig, train
+    from .train.trainer import train
 
     output = run_dir.parent
     generator = variant != "action-only"
+    init_from = None
+    if generator and plan.warmup_steps_generator:
+        init_from = str(list_checkpoints(output / "warmup")[-1])
     train(
-        TrainConfig(
-            dataset=str(output / "data"),
-            output=str(run_dir),
-            preset="tiny",
+        _train_config(
+            output,
+            run_dir,
+            "data",
+            plan.train_steps,
+            plan,
+            seed,
             variant="multi-level" if variant == "enfold" else variant,
-            steps=plan.train_steps,
-            batch_size=plan.batch_size,
-            learning_rate=plan.learning_rate,
-            warmup_steps=plan.warmup_steps,
             ema_decay=plan.ema_decay,
-            seed=seed,
-            save_every=max(1, plan.train_steps // 4),
-            keep_last=1,
-            log_every=max(1, min(25, plan.train_steps // 10)),
-            vae=str(output / "vae"),
             latent_cache=str(output / "cache" / "latents") if generator else None,
-            text_cache=str(output / "cache" / "text"),
-            resume=bool(list_checkpoints(run_dir)),  # an interrupted run continues where it stopped
+            init_from=init_from,
         )
     )
 
@@ -314,10 +373,16 @@ def write_report(output: str | Path) -> Path:
     lines = ["# enfold demo report", ""]
     budget = settings["budget"]
     ema = f"EMA {budget['ema_decay']}" if budget.get("ema_decay") else "no EMA"
+    teacher = "the teacher (generator) starts fresh"
+    if budget.get("warmup_steps_generator"):
+        pool = budget.get("pool_demos_per_task", 0)
+        source = f"a pool of {pool} more videos per task" if pool else "the demonstrations' video"
+        teacher = f"the teacher (generator) is warmed up for {budget['warmup_steps_generator']} steps on {source}"
     lines += [
         f"Budget `{budget['name']}`, seed {settings['seed']}: {budget['demos_per_task']} demonstrations per task, "
         f"{budget['train_steps']} training steps of batch {budget['batch_size']} (lr {budget['learning_rate']:g}, "
-        f"{ema}) for each policy, {budget['episodes_per_task']} evaluation episodes per task.",
+        f"{ema}) for each policy, {teacher}; {budget['episodes_per_task']} evaluation episodes per task, the same "
+        "seeds for both policies.",
         "",
     ]
     lines += ["## Stages", "", "| stage | wall time (s) | this invocation |", "|---|---:|---|"]

@@ -9,6 +9,7 @@ or a batch of them with a leading dimension.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -23,6 +24,22 @@ from .models.enfold import CONFIG_NAME, CONTROL, WEIGHTS_NAME, Enfold
 from .models.text_encoder import MemoTextEncoder
 
 NORM_STATS_NAME = "norm_stats.json"
+ENV_CONFIG_NAME = "env_config.json"  # optional: how a simulator rendered the training images (see read_env_config)
+
+
+def read_env_config(directory: str | Path) -> dict[str, Any] | None:
+    """The export's record of the simulator settings its training data was collected with: {"benchmark": name,
+    "config": fields of that benchmark's env config}, or None for data from elsewhere (a real robot, LIBERO files)."""
+    path = Path(directory) / ENV_CONFIG_NAME
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from err
+    if not isinstance(record, dict) or not isinstance(record.get("config"), dict) or "benchmark" not in record:
+        raise ValueError(f"{path}: expected an object with 'benchmark' and 'config', got {record!r}")
+    return record
 
 
 @dataclass(frozen=True)

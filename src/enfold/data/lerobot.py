@@ -27,7 +27,17 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 from .stats import aggregate_stats, feature_stats, image_stats, stats_from_json, stats_to_json
-from .video import DEFAULT_VCODEC, VideoDecodeError, VideoEncoder, VideoReader, VideoReaderPool, codec_tag
+from .video import (
+    DEFAULT_CRF,
+    DEFAULT_PIX_FMT,
+    DEFAULT_VCODEC,
+    VideoDecodeError,
+    VideoEncoder,
+    VideoReader,
+    VideoReaderPool,
+    check_video_settings,
+    codec_tag,
+)
 
 CODEBASE_VERSION = "v3.0"
 INFO_PATH = "meta/info.json"
@@ -89,7 +99,10 @@ class LeRobotWriter:
         chunks_size: int = 1000,
         data_files_size_in_mb: int = 100,
         video_files_size_in_mb: int = 500,
+        crf: int = DEFAULT_CRF,
+        pix_fmt: str = DEFAULT_PIX_FMT,
     ) -> None:
+        check_video_settings(vcodec, crf, pix_fmt)  # before anything is created on disk
         self.final_root = Path(root)
         if self.final_root.exists():
             raise FileExistsError(f"{self.final_root} already exists; remove it or choose another output")
@@ -99,6 +112,7 @@ class LeRobotWriter:
         self.root.mkdir(parents=True)
         (self.root / INCOMPLETE_MARKER).write_text("being written; only finalize() removes this file\n")
         self.fps, self.robot_type, self.vcodec = fps, robot_type, vcodec
+        self.crf, self.pix_fmt = crf, pix_fmt
         self.chunks_size, self.data_mb, self.video_mb = chunks_size, data_files_size_in_mb, video_files_size_in_mb
         self.features = {k: dict(v) for k, v in features.items()}
         for key, feature in self.features.items():
@@ -216,7 +230,9 @@ class LeRobotWriter:
         if encoder is None:
             height, width = frames.shape[1:3]
             path = self.root / VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
-            encoder = self._video[key] = VideoEncoder(path, self.fps, height, width, self.vcodec)
+            encoder = self._video[key] = VideoEncoder(
+                path, self.fps, height, width, self.vcodec, crf=self.crf, pix_fmt=self.pix_fmt
+            )
         start = encoder.frames_written / self.fps
         encoder.write(frames)
         return {
@@ -266,7 +282,7 @@ class LeRobotWriter:
                     "video.height": h,
                     "video.width": w,
                     "video.codec": codec_tag(self.vcodec),
-                    "video.pix_fmt": "yuv420p",
+                    "video.pix_fmt": self.pix_fmt,
                     "video.is_depth_map": False,
                     "video.fps": self.fps,
                     "video.channels": c,
@@ -358,6 +374,11 @@ class LeRobotDataset:
         self._videos = VideoReaderPool()
 
     # --- metadata ---
+
+    def extra_meta(self, name: str) -> Any | None:
+        """A JSON file that a writer added under meta/ (`LeRobotWriter.finalize(extra_meta=...)`), or None."""
+        path = self.root / "meta" / name
+        return _read_json(path) if path.is_file() else None
 
     def _read_tasks(self) -> list[str]:
         table = _read_parquet(self.root / TASKS_PATH)

@@ -16,6 +16,9 @@ import numpy as np
 
 # LeRobot's own encoder settings: a keyframe every 2 frames keeps seeking cheap; crf 30 keeps files small.
 DEFAULT_VCODEC = "h264"
+DEFAULT_CRF = 30
+DEFAULT_PIX_FMT = "yuv420p"
+PIX_FMTS = ("yuv420p", "yuv444p")  # 4:4:4 keeps the colour of 1-2 pixel objects that 4:2:0 averages away
 ENCODER_NAMES = {"h264": "libx264", "av1": "libsvtav1", "libx264": "libx264", "libsvtav1": "libsvtav1"}
 CODEC_TAGS = {"libx264": "h264", "libsvtav1": "av1"}
 
@@ -23,6 +26,18 @@ CODEC_TAGS = {"libx264": "h264", "libsvtav1": "av1"}
 def codec_tag(vcodec: str) -> str:
     """The codec name LeRobot records in info.json ("h264", "av1") for an encoder choice."""
     return CODEC_TAGS[ENCODER_NAMES[vcodec]]
+
+
+def check_video_settings(vcodec: str, crf: int, pix_fmt: str) -> None:
+    if vcodec not in ENCODER_NAMES:
+        raise ValueError(f"unknown video codec {vcodec!r}; choose one of {sorted(ENCODER_NAMES)}")
+    if pix_fmt not in PIX_FMTS:
+        raise ValueError(f"unknown pixel format {pix_fmt!r}; choose one of {list(PIX_FMTS)}")
+    top = 63 if ENCODER_NAMES[vcodec] == "libsvtav1" else 51
+    if not 0 <= crf <= top:
+        raise ValueError(f"crf {crf} is outside 0..{top} for {vcodec}")
+    if crf == 0 and ENCODER_NAMES[vcodec] == "libsvtav1":
+        raise ValueError("libsvtav1 has no lossless crf 0; use h264 for lossless video")
 
 
 class VideoDecodeError(RuntimeError):
@@ -39,11 +54,11 @@ class VideoEncoder:
         height: int,
         width: int,
         vcodec: str = DEFAULT_VCODEC,
-        crf: int = 30,
+        crf: int = DEFAULT_CRF,
         gop: int = 2,
+        pix_fmt: str = DEFAULT_PIX_FMT,
     ) -> None:
-        if vcodec not in ENCODER_NAMES:
-            raise ValueError(f"unknown video codec {vcodec!r}; choose one of {sorted(ENCODER_NAMES)}")
+        check_video_settings(vcodec, crf, pix_fmt)
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.fps = fps
@@ -54,7 +69,7 @@ class VideoEncoder:
             options["preset"] = "12"
         self.stream = self.container.add_stream(self.encoder, rate=fps, options=options)
         self.stream.width, self.stream.height = width, height
-        self.stream.pix_fmt = "yuv420p"
+        self.stream.pix_fmt = pix_fmt
         self.stream.time_base = Fraction(1, fps)
         self.frames_written = 0
 

@@ -16,10 +16,12 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from ..data.lerobot import LeRobotWriter
+from .metaworld import ALL_TASKS, DEFAULT_SCENE_FOVY, MT10_TASKS, MetaWorldConfig
 
 COLLECTION_SEEDS = range(0, 1_000_000)  # evaluation seeds start at 1_000_000: never an initial state seen in training
-SEEDS_PER_TASK = 10_000  # task i draws its seeds from [i * SEEDS_PER_TASK, (i + 1) * SEEDS_PER_TASK)
+SEEDS_PER_TASK = 10_000  # task i (of ALL_TASKS, MT10 first) draws its seeds from [i * SEEDS_PER_TASK, (i + 1) * ...)
 MAX_ATTEMPTS_FACTOR = 3  # give up on a task after this many times the requested demos
+LOSSLESS_CRF, LOSSLESS_PIX_FMT = 0, "yuv444p"
 
 
 @dataclass
@@ -33,12 +35,11 @@ class CollectionReport:
     dropped: list[dict] = field(default_factory=list)
 
 
-def _worker_rollout(job: tuple[str, int, tuple[str, ...], tuple[int, int], int]):
+def _worker_rollout(job: tuple[str, int, MetaWorldConfig]):
     """Runs in a worker process: one expert episode (the env of the last task is kept for the next job)."""
-    from .metaworld import MetaWorldConfig, MetaWorldEnv, rollout_expert
+    from .metaworld import MetaWorldEnv, rollout_expert
 
-    task, seed, views, image_size, max_steps = job
-    config = MetaWorldConfig(views=views, image_size=image_size, max_episode_steps=max_steps)
+    task, seed, config = job
     cached = getattr(_worker_rollout, "env", None)
     if cached is None or cached.task != task or cached.config != config:
         if cached is not None:
@@ -57,18 +58,34 @@ def collect_metaworld(
     seed: int = 0,
     workers: int = 2,
     vcodec: str = "h264",
+    crf: int = LOSSLESS_CRF,
+    pix_fmt: str = LOSSLESS_PIX_FMT,
+    scene_fovy: float | None = DEFAULT_SCENE_FOVY,
+    render_scale: int = 1,
 ) -> CollectionReport:
-    from .metaworld import MT10_TASKS
-
+    """``crf``/``pix_fmt`` default to lossless H.264: evaluation feeds the policy raw renders, so training frames
+    that keep the 1-3 pixel targets are the same images (LeRobot's crf 30 4:2:0 loses them at 64x64); the files stay
+    small (~0.1 MB per demonstration). ``scene_fovy`` and ``render_scale`` go to `MetaWorldConfig` and are recorded
+    in meta/enfold_collection.json, from which training copies them to the control export for evaluation."""
     tasks = list(tasks or MT10_TASKS)
-    unknown = [t for t in tasks if t not in MT10_TASKS]
+    unknown = [t for t in tasks if t not in ALL_TASKS]
     if unknown:
-        raise ValueError(f"unknown MT10 tasks {unknown}; choose among {list(MT10_TASKS)}")
+        raise ValueError(
+            f"unknown MetaWorld tasks {unknown}; MT10's are {list(MT10_TASKS)} "
+            "(all 50: enfold.envs.metaworld.ALL_TASKS)"
+        )
     if demos_per_task < 1:
         raise ValueError("demos_per_task must be at least 1")
     if not 0 <= seed < SEEDS_PER_TASK - MAX_ATTEMPTS_FACTOR * demos_per_task:
         raise ValueError(f"seed must leave room in [0, {SEEDS_PER_TASK}) for the task's attempts")
     height, width = image_size
+    env_config = MetaWorldConfig(
+        views=tuple(views),
+        image_size=(height, width),
+        max_episode_steps=max_episode_steps,
+        scene_fovy=scene_fovy,
+        render_scale=render_scale,
+    )
     features = {
         **{f"observation.images.{view}": {"dtype": "video", "shape": [height, width, 3]} for view in views},
         "observation.state": {"dtype": "float32", "shape": [4], "names": ["hand_x", "hand_y", "hand_z", "gripper"]},
@@ -85,12 +102,16 @@ def collect_metaworld(
             tqdm(total=demos_per_task * len(tasks), desc="collect MT10", unit="demo") as bar,
         ):
             for task in tasks:
-                kept, attempts = _collect_task(
-                    pool, bar, task, demos_per_task, seed, views, image_size, max_episode_steps, report
-                )
+                kept, attempts = _collect_task(pool, bar, task, demos_per_task, seed, env_config, report)
                 if kept and writer is None:
                     writer = LeRobotWriter(
-                        output, fps=kept[0][1], features=features, robot_type="sawyer", vcodec=vcodec
+                        output,
+                        fps=kept[0][1],
+                        features=features,
+                        robot_type="sawyer",
+                        vcodec=vcodec,
+                        crf=crf,
+                        pix_fmt=pix_fmt,
                     )
                 for episode, _ in kept:
                     frames = {f"observation.images.{v}": episode.views[v] for v in views}
@@ -120,6 +141,8 @@ def collect_metaworld(
         "views": list(views),
         "image_size": [height, width],
         "max_episode_steps": max_episode_steps,
+        "env_config": asdict(env_config),  # what evaluation must render to show the policy the same images
+        "video": {"vcodec": vcodec, "crf": crf, "pix_fmt": pix_fmt},
         "episodes": episodes_meta,
         **asdict(report),
     }
@@ -133,19 +156,15 @@ def _collect_task(
     task: str,
     demos: int,
     seed: int,
-    views: Sequence[str],
-    image_size: tuple[int, int],
-    max_steps: int,
+    env_config: MetaWorldConfig,
     report: CollectionReport,
 ) -> tuple[list, int]:
     """`demos` successful episodes of one task, sorted by seed; failures are counted and replaced."""
-    from .metaworld import MT10_TASKS
-
-    next_seed = list(MT10_TASKS).index(task) * SEEDS_PER_TASK + seed
+    next_seed = list(ALL_TASKS).index(task) * SEEDS_PER_TASK + seed  # MT10 tasks keep indices 0..9
     kept, attempts = [], 0
     while len(kept) < demos and attempts < MAX_ATTEMPTS_FACTOR * demos:
         wanted = demos - len(kept)
-        jobs = [(task, next_seed + i, tuple(views), tuple(image_size), max_steps) for i in range(wanted)]
+        jobs = [(task, next_seed + i, env_config) for i in range(wanted)]
         next_seed, attempts = next_seed + wanted, attempts + wanted
         for episode, fps in pool.imap(_worker_rollout, jobs):
             if episode.success:

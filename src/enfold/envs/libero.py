@@ -328,8 +328,13 @@ class LiberoEnv:
         self._steps, self._ended = 0, False
         return self._observation(raw)
 
-    def step(self, action: np.ndarray) -> tuple[LiberoObservation, float, bool, bool, dict[str, Any]]:
-        """Apply a 7-D action: (obs, reward, terminated, truncated, info); terminated means the task succeeded."""
+    def step(
+        self, action: np.ndarray, render: bool = True
+    ) -> tuple[LiberoObservation, float, bool, bool, dict[str, Any]]:
+        """Apply a 7-D action: (obs, reward, terminated, truncated, info); terminated means the task succeeded.
+
+        ``render`` is accepted for the rollout loop's sake and has no effect: robosuite renders its cameras inside
+        every step of the simulator."""
         if self._steps is None or self._ended:
             raise RuntimeError("call reset() before step() (first use, or the episode ended)")
         action = np.asarray(action, dtype=np.float64)

@@ -39,6 +39,9 @@ from metaworld.policies.policy import Policy
 from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
 __all__ = [
+    "ALL_TASKS",
+    "DEFAULT_SCENE_FOVY",
+    "EXPERTS",
     "GL_BACKEND",
     "MT10_EXPERTS",
     "MT10_TASKS",
@@ -74,13 +77,31 @@ MT10_TASKS: Mapping[str, str] = types.MappingProxyType(
 )
 assert tuple(MT10_TASKS) == tuple(MT10_V3), "MT10_TASKS must list MetaWorld's MT10 tasks in its order"
 
-# MetaWorld's scripted expert for each task (they succeed on about 98% of seeds).
-MT10_EXPERTS: Mapping[str, type[Policy]] = types.MappingProxyType({task: ENV_POLICY_MAP[task] for task in MT10_TASKS})
+# Every MetaWorld v3 task, MT10's first (in its order), then the other forty by name: what `enfold collect` can
+# record (the others feed action-free video pools). Their instructions are their names in words.
+ALL_TASKS: Mapping[str, str] = types.MappingProxyType(
+    {
+        **MT10_TASKS,
+        **{
+            task: task.removesuffix("-v3").replace("-", " ")
+            for task in sorted(ALL_V3_ENVIRONMENTS)
+            if task not in MT10_TASKS
+        },
+    }
+)
+
+# MetaWorld's scripted expert for each task (on MT10 they succeed on about 98% of seeds).
+EXPERTS: Mapping[str, type[Policy]] = types.MappingProxyType({task: ENV_POLICY_MAP[task] for task in ALL_TASKS})
+MT10_EXPERTS: Mapping[str, type[Policy]] = types.MappingProxyType({task: EXPERTS[task] for task in MT10_TASKS})
 
 VIEW_NAMES = ("scene", "gripper")
 STATE_DIM = 4  # hand xyz (raw[0:3]) and gripper opening in [0, 1] (raw[3]), MetaWorld's proprioceptive part
 RAW_OBS_DIM = 39  # (hand, gripper, objects) now and one step before (18 + 18), then the goal position (3)
 ACTION_DIM = 4  # hand xyz displacement and gripper effort, each in [-1, 1]
+
+# The scene camera's vertical field of view (degrees; MetaWorld declares 60): at 64x64, 40 makes the 1-3 pixel goal
+# markers, puck and peg about 1.5 times larger and keeps the doors, drawers and windows in view.
+DEFAULT_SCENE_FOVY = 40.0
 
 # Steps recorded after the first success, so that a demonstration's last frames show the goal achieved and held.
 POST_SUCCESS_STEPS = 10
@@ -98,6 +119,11 @@ class MetaWorldConfig:
     ``scene_camera`` "corner4" sees the robot and the whole table from the front-right (the viewpoint LeRobot's
     MetaWorld uses); "gripperPOV" is the wrist camera looking down between the fingers. Experts need 36-250 steps
     (median 45-92 per task), hence 300 steps by default.
+
+    At 64x64 the goal markers, the puck and the peg are 1-3 pixels: ``scene_fovy`` narrows the scene camera's
+    vertical field of view from MetaWorld's 60 degrees (None keeps it) so they cover more pixels while the workspace
+    stays in view, and ``render_scale`` renders k times larger and averages k x k blocks (anti-aliasing: a small
+    object blends into its pixel instead of appearing or vanishing as it moves across the sampling grid).
     """
 
     views: tuple[str, ...] = VIEW_NAMES
@@ -105,6 +131,8 @@ class MetaWorldConfig:
     max_episode_steps: int = 300
     scene_camera: str = "corner4"
     gripper_camera: str = "gripperPOV"
+    scene_fovy: float | None = DEFAULT_SCENE_FOVY
+    render_scale: int = 1
 
     def __post_init__(self) -> None:
         unknown = [view for view in self.views if view not in VIEW_NAMES]
@@ -114,6 +142,19 @@ class MetaWorldConfig:
             raise ValueError(f"image_size must be (height, width) of positive ints, got {self.image_size}")
         if self.max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be positive, got {self.max_episode_steps}")
+        if self.scene_fovy is not None and not 1.0 <= self.scene_fovy <= 170.0:
+            raise ValueError(f"scene_fovy must be in [1, 170] degrees (or None), got {self.scene_fovy}")
+        if not isinstance(self.render_scale, int) or self.render_scale < 1:
+            raise ValueError(f"render_scale must be a positive int, got {self.render_scale}")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> MetaWorldConfig:
+        """The config as `dataclasses.asdict` wrote it (JSON lists back to tuples), unknown keys refused."""
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - fields)
+        if unknown:
+            raise ValueError(f"unknown MetaWorldConfig keys {unknown}; known: {sorted(fields)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
     def camera(self, view: str) -> str:
         """The MuJoCo camera that renders ``view``."""
@@ -151,7 +192,8 @@ def orient_image(camera: str, image: np.ndarray) -> np.ndarray:
 
 
 class MetaWorldEnv:
-    """One MT10 task, gymnasium-style: ``reset(seed)`` then ``step(action)`` until ``truncated``.
+    """One MetaWorld task (MT10's, or any of `ALL_TASKS`), gymnasium-style: ``reset(seed)``, then ``step(action)``
+    until ``truncated``.
 
     The seed alone determines the initial state (object and goal positions); ``terminated`` is always False as
     MetaWorld tasks have no terminal state, and ``info["success"]`` says whether the task is achieved.
@@ -160,16 +202,23 @@ class MetaWorldEnv:
     def __init__(self, task: str, config: MetaWorldConfig | None = None) -> None:
         if _GL_ERROR is not None:
             raise _GL_ERROR
-        if task not in MT10_TASKS:
-            raise ValueError(f"unknown MT10 task {task!r}; choose one of {list(MT10_TASKS)}")
+        if task not in ALL_TASKS:
+            raise ValueError(
+                f"unknown MetaWorld task {task!r}; MT10's are {list(MT10_TASKS)} "
+                "(all 50: enfold.envs.metaworld.ALL_TASKS)"
+            )
         self.task = task
-        self.instruction = MT10_TASKS[task]
+        self.instruction = ALL_TASKS[task]
         self.config = config or MetaWorldConfig()
         self._env = _make_seedable_env(task, self.config.max_episode_steps)
         self.action_space: Box = self._env.action_space
         self._cameras = {view: self.config.camera(view) for view in self.config.views}
         self._camera_ids = {view: _camera_id(self._env.model, camera) for view, camera in self._cameras.items()}
-        self._renderer = _make_renderer(self._env.model, *self.config.image_size)
+        if self.config.scene_fovy is not None and "scene" in self._camera_ids:
+            self._env.model.cam_fovy[self._camera_ids["scene"]] = self.config.scene_fovy
+        height, width = self.config.image_size
+        scale = self.config.render_scale
+        self._renderer = _make_renderer(self._env.model, height * scale, width * scale)
         # mujoco terminates its EGL display at exit, and a renderer freed after that prints an EGLError; atexit runs the
         # last registered first, and mujoco registered with the first renderer, so this closes ours in time.
         self._close_at_exit = functools.partial(_close_renderer, weakref.ref(self._renderer))
@@ -203,8 +252,11 @@ class MetaWorldEnv:
         self._steps = 0
         return self._observation(raw)
 
-    def step(self, action: np.ndarray) -> tuple[Observation, float, bool, bool, dict[str, Any]]:
-        """Apply a 4-D action in [-1, 1] (MetaWorld clips beyond it): (obs, reward, terminated, truncated, info)."""
+    def step(self, action: np.ndarray, render: bool = True) -> tuple[Observation, float, bool, bool, dict[str, Any]]:
+        """Apply a 4-D action in [-1, 1] (MetaWorld clips beyond it): (obs, reward, terminated, truncated, info).
+
+        ``render=False`` skips the cameras (``obs["views"]`` is empty): rendering is most of a step's cost, and a
+        policy that replans every K steps looks at one observation in K."""
         if self._steps is None or self._steps >= self.config.max_episode_steps:
             raise RuntimeError("call reset() before step() (first use, or the episode was truncated)")
         action = np.asarray(action, dtype=np.float32)
@@ -214,14 +266,17 @@ class MetaWorldEnv:
         self._steps += 1
         info = {**info, "success": bool(info["success"])}
         truncated = self._steps >= self.config.max_episode_steps
-        return self._observation(raw), float(reward), bool(terminated), truncated, info
+        return self._observation(raw, render), float(reward), bool(terminated), truncated, info
 
     def render(self) -> dict[str, np.ndarray]:
         """The configured views of the current state, upright, as uint8 (H, W, 3)."""
         views = {}
         for view, camera_id in self._camera_ids.items():
             self._renderer.update_scene(self._env.data, camera=camera_id)
-            views[view] = orient_image(self._cameras[view], self._renderer.render())
+            image = self._renderer.render()
+            if self.config.render_scale > 1:
+                image = _average_blocks(image, self.config.render_scale)
+            views[view] = orient_image(self._cameras[view], image)
         return views
 
     def close(self) -> None:
@@ -235,9 +290,17 @@ class MetaWorldEnv:
     def __exit__(self, *_exc: object) -> None:
         self.close()
 
-    def _observation(self, raw: np.ndarray) -> Observation:
+    def _observation(self, raw: np.ndarray, render: bool = True) -> Observation:
         raw = np.array(raw, dtype=np.float64)
-        return Observation(views=self.render(), state=raw[:STATE_DIM].astype(np.float32), raw=raw)
+        views = self.render() if render else {}
+        return Observation(views=views, state=raw[:STATE_DIM].astype(np.float32), raw=raw)
+
+
+def _average_blocks(image: np.ndarray, k: int) -> np.ndarray:
+    """(k*H, k*W, 3) uint8 -> (H, W, 3): the mean of each k x k block, rounded (a box-filter downsample)."""
+    h, w = image.shape[0] // k, image.shape[1] // k
+    blocks = image.reshape(h, k, w, k, 3).astype(np.float32)
+    return (blocks.mean(axis=(1, 3)) + 0.5).astype(np.uint8)
 
 
 def expert_action(task: str, raw_obs: np.ndarray) -> np.ndarray:
@@ -312,9 +375,9 @@ def _record(env: MetaWorldEnv, seed: int, progress: Callable[[int], object] | No
 @functools.cache
 def _expert(task: str) -> Policy:
     # The experts are stateless, so one instance per task serves every call.
-    if task not in MT10_EXPERTS:
-        raise ValueError(f"no expert for {task!r}; choose one of {list(MT10_EXPERTS)}")
-    return MT10_EXPERTS[task]()
+    if task not in EXPERTS:
+        raise ValueError(f"no expert for {task!r}; choose one of {list(EXPERTS)}")
+    return EXPERTS[task]()
 
 
 def _make_seedable_env(task: str, max_episode_steps: int) -> SawyerXYZEnv:

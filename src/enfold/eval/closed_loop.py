@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..policy import read_env_config
 from .report import EvalResult
 from .rollout import EpisodeJob, EvalError, EvalSetupError, RolloutSettings, load_policy, run_jobs, warm_up
 
@@ -150,6 +151,12 @@ def _metaworld(policy_config: Any, checkpoint: Path, max_steps: int | None, env_
     assert COLLECTION_SEEDS.stop == DEFAULT_SEED, "evaluation seeds must start where collection seeds end"
     where, size = _check_fits("metaworld-mt10", policy_config, checkpoint, mw)
     views = _policy_views(policy_config)
+    recorded = read_env_config(checkpoint)
+    if env_config is None and recorded is not None and recorded["benchmark"] == "metaworld-mt10":
+        # render what the training data showed (camera, field of view); views, size and step limit are this run's
+        per_run = ("views", "image_size", "max_episode_steps")
+        rendering = {k: v for k, v in recorded["config"].items() if k not in per_run}
+        env_config = mw.MetaWorldConfig.from_dict({"views": list(views), "image_size": list(size), **rendering})
     env_config = _env_config("metaworld-mt10", mw.MetaWorldConfig, env_config, views, size, where, max_steps)
     factory = SimulatorFactory.of("metaworld-mt10", mw.__name__, "MetaWorldEnv", env_config)
     return _Benchmark("metaworld-mt10", mw.MT10_TASKS, COLLECTION_SEEDS.stop, factory)

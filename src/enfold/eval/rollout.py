@@ -60,8 +60,9 @@ class ClosedLoopEnv(Protocol):
     """What the rollout loop needs of an environment (`enfold.envs.metaworld.MetaWorldEnv` is one).
 
     ``reset(seed)`` returns an observation ``{"views": {name: uint8 (H, W, 3)}, "state": (S,), ...}`` whose initial
-    state depends on ``seed`` only; ``step(action)`` returns ``(observation, reward, terminated, truncated, info)``
-    with ``info["success"]`` saying whether the task is achieved.
+    state depends on ``seed`` only; ``step(action, render)`` returns ``(observation, reward, terminated, truncated,
+    info)`` with ``info["success"]`` saying whether the task is achieved; with ``render=False`` the observation's
+    views may be left out (the loop asks for them only where the policy or a video looks).
     """
 
     task: str
@@ -72,7 +73,9 @@ class ClosedLoopEnv(Protocol):
 
     def reset(self, seed: int) -> Mapping[str, Any]: ...
 
-    def step(self, action: np.ndarray) -> tuple[Mapping[str, Any], float, bool, bool, dict[str, Any]]: ...
+    def step(
+        self, action: np.ndarray, render: bool = True
+    ) -> tuple[Mapping[str, Any], float, bool, bool, dict[str, Any]]: ...
 
     def close(self) -> None: ...
 
@@ -195,9 +198,12 @@ def run_episode(
         )
         model_ms.append(policy.last_timing.model_ms)
         wall_ms.append(policy.last_timing.total_ms)
-        for action in chunk[:replan]:
+        executed = chunk[:replan]
+        for position, action in enumerate(executed):
             action = np.ascontiguousarray(action, dtype=np.float32)
-            observation, _, terminated, truncated, info = env.step(action)
+            # the policy sees only the observation after a chunk's last action: render that one (and video frames)
+            render = frames is not None or position == len(executed) - 1
+            observation, _, terminated, truncated, info = env.step(action, render=render)
             steps += 1
             digest.update(action.tobytes())
             if frames is not None:

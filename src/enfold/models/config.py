@@ -7,10 +7,14 @@ Paper values come from shared/paper/enfold.tex, Appendix B, Table "training_conf
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
+import types
+import typing
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, get_type_hints
 
 
 @dataclass(frozen=True)
@@ -39,7 +43,8 @@ class EncoderConfig:
     rope_theta: float = 100.0
     text_insert_layer: int = 8  # instruction tokens join the stream before this block (0-based)
     tap_layers: tuple[int, ...] = (7, 15, 23, 31)  # block outputs concatenated for the prediction head
-    z_dim: int = 1024
+    stem: str = "patch"  # "patch": DINOv3's patch embedding; "conv": early convolutions (models/encoder.py)
+    stem_channels: tuple[int, ...] = (32, 64, 128)  # conv stem: one 4x4 stride-2 layer per halving of patch_size
     pretrained: str | None = None  # local DINOv3ViTModel directory (transformers format)
 
 
@@ -161,6 +166,7 @@ class LossConfig:
     multi-level (Enfold), single-level (one teacher block), future-pixels (F predicts the future frames),
     action-only (no G2R; the action loss trains the encoder), video-only (the generator without z)."""
 
+    lambda_g2r: float = 1.0  # 0 leaves the encoder as initialised (a control: what a frozen random encoder gives)
     lambda_r2g: float = 1.0
     lambda_task: float = 1.0
     smooth_l1_beta: float = 1.0
@@ -178,6 +184,7 @@ class TrainingConfig:
     learning_rate: float = 1e-4
     weight_decay: float = 0.01
     precision: str = "bf16"
+    random_shift: int = 0  # DrQ augmentation: pad each view by this many pixels, crop back at a random offset
 
 
 @dataclass(frozen=True)
@@ -334,6 +341,16 @@ def _validate(config: EnfoldConfig) -> None:
     if h % (s * ph) or w % (s * pw):
         raise ValueError(f"{name}: canvas {h}x{w} is not divisible by VAE compression x generator patch ({s * ph})")
     enc = config.encoder
+    if enc.stem not in ("patch", "conv"):
+        raise ValueError(f"{name}: encoder.stem must be 'patch' or 'conv', got {enc.stem!r}")
+    if enc.stem == "conv":
+        if 2 ** len(enc.stem_channels) != p:
+            raise ValueError(
+                f"{name}: a conv stem needs one stride-2 layer per halving of the patch size {p}: "
+                f"log2({p}) channels, got encoder.stem_channels {list(enc.stem_channels)}"
+            )
+        if enc.pretrained:
+            raise ValueError(f"{name}: a pretrained DINOv3 keeps its own patch embedding (encoder.stem 'patch')")
     for layer in (*enc.tap_layers, enc.text_insert_layer):
         if not 0 <= layer < enc.num_layers:
             raise ValueError(f"{name}: encoder layer {layer} outside 0..{enc.num_layers - 1}")
@@ -432,7 +449,6 @@ PRESETS: dict[str, EnfoldConfig] = {
             patch_size=8,
             text_insert_layer=1,
             tap_layers=(0, 1, 2, 3),
-            z_dim=64,
         ),
         text=TextConfig(),
         generator=GeneratorConfig(
@@ -447,17 +463,91 @@ PRESETS: dict[str, EnfoldConfig] = {
         ),
         vae=VAEConfig(base_dim=8, z_dim=8, num_res_blocks=1),  # 0.65M: trained from nothing in minutes on a CPU
         prediction_head=PredictionHeadConfig(num_layers=2, hidden_size=64, num_heads=4, time_embed_dim=64),
+        # The action head reads sg(z) and nothing else trains it: 4 x 128 (2 x 64 before) is the measured lever of
+        # the embedded benchmark (+12 points for Enfold, +7 for action-only at 1500 steps; README, "The recipe").
         action_head=ActionHeadConfig(
-            num_layers=2,
-            hidden_size=64,
+            num_layers=4,
+            hidden_size=128,
             num_heads=4,
             time_embed_dim=64,
             action_dim=4,
             state_dim=4,
         ),
+        # The paper's future clip is 32 frames at LIBERO's 20 Hz, 1.6 s; MetaWorld steps at 80 Hz, so the same time is
+        # 128 frames: at stride 16 the generator still sees 1 + 8 frames (measured +4 points for Enfold).
+        temporal=TemporalConfig(video_future_frames=128, video_stride=16),
         training=TrainingConfig(global_batch_size=8, epochs=1, steps=2000, precision="fp32"),
     ),
 }
+
+
+def apply_overrides(config: EnfoldConfig, assignments: Iterable[str]) -> EnfoldConfig:
+    """`config` with `dotted.key=value` assignments applied, e.g. "encoder.stem=conv", "action_head.num_layers=4",
+    "encoder.stem_channels=[16,32,64]", "vae.pretrained=null". Values are JSON (a bare word is a string); each is
+    checked against its field's type, and an unknown key is an error that lists the nearest names."""
+    for assignment in assignments:
+        key, sep, raw = assignment.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"override {assignment!r} is not of the form dotted.key=value")
+        path = key.strip().split(".")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        config = _override(config, path, value, key.strip())
+    return config
+
+
+def _override(node: Any, path: list[str], value: Any, key: str) -> Any:
+    hints = get_type_hints(type(node))
+    name = path[0]
+    if name not in hints or name == "views":
+        known = [k for k in _dotted_keys(EnfoldConfig) if k != "views"]
+        near = difflib.get_close_matches(key, known, n=3, cutoff=0.5)
+        hint = f"; did you mean {', '.join(near)}?" if near else f"; known keys: {', '.join(known)}"
+        raise ValueError(f"unknown config key {key!r}{hint}")
+    if len(path) > 1:
+        child = getattr(node, name)
+        if not dataclasses.is_dataclass(child):
+            raise ValueError(f"config key {key!r}: {name!r} is a {type(child).__name__}, not a section")
+        return dataclasses.replace(node, **{name: _override(child, path[1:], value, key)})
+    return dataclasses.replace(node, **{name: _typed(value, hints[name], key)})
+
+
+def _typed(value: Any, hint: Any, key: str) -> Any:
+    """`value` as a `hint` (int, float, str, bool, tuple[int, ...], X | None), or a ValueError naming `key`."""
+    options = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union, types.UnionType) else (hint,)
+    for option in options:
+        if option is type(None) and value is None:
+            return None
+        if option is bool and isinstance(value, bool):
+            return value
+        if option is int and isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if option is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if option is str and isinstance(value, str):
+            return value
+        if typing.get_origin(option) is tuple and isinstance(value, list):
+            item = typing.get_args(option)[0]
+            return tuple(_typed(v, item, key) for v in value)
+    raise ValueError(f"config key {key!r} takes {_type_name(hint)}, got {value!r}")
+
+
+def _type_name(hint: Any) -> str:
+    plain = typing.get_origin(hint) is None and hasattr(hint, "__name__")
+    return hint.__name__ if plain else str(hint).replace("typing.", "")
+
+
+def _dotted_keys(cls: type, prefix: str = "") -> list[str]:
+    keys = []
+    for f in dataclasses.fields(cls):
+        kind = _NESTED.get((cls.__name__, f.name))
+        if kind is not None and kind is not ViewLayout:
+            keys += _dotted_keys(kind, f"{prefix}{f.name}.")
+        else:
+            keys.append(prefix + f.name)
+    return keys
 
 
 def get_preset(name: str) -> EnfoldConfig:

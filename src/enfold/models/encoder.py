@@ -1,8 +1,13 @@
 """Predictive encoder U: DINOv3 ViT (transformers' DINOv3ViTModel) over the tiled camera views, with the instruction
 inserted into the token stream from `text_insert_layer` on.
 
-Outputs z (last-block patch tokens -> z_dim, LayerNorm) for the action head and the generator, and the multi-level
-tokens (block outputs at `tap_layers`, concatenated, LayerNorm) for the prediction head.
+Outputs z, the final block's patch tokens after DINOv3's own final norm, at the encoder's width (each reader owns
+the projection it reads z through: the action head's input layer, the generator's context projection), and the
+multi-level tokens (block outputs at `tap_layers`, concatenated, LayerNorm) for the prediction head.
+
+`stem="conv"` replaces the patch embedding by early convolutions (4x4, stride 2, one per halving of the patch size,
+then a 1x1 projection to tokens; Xiao et al. 2021, Masked World Models): small ViTs trained from nothing on 64x64
+robot images keep small objects better through them. The DINOv3 blocks, RoPE and token layout stay as they are.
 """
 
 from __future__ import annotations
@@ -34,8 +39,8 @@ _CHECKED_FIELDS = {
 
 @dataclass
 class EncoderOutput:
-    z: torch.Tensor  # (B, N, z_dim)
-    multi_level: torch.Tensor  # (B, N, len(tap_layers) * hidden)
+    z: torch.Tensor  # (B, N, hidden_size)
+    multi_level: torch.Tensor | None  # (B, N, len(tap_layers) * hidden); None where no prediction head reads it
     grid: tuple[int, int]  # patch grid (h, w) of the N tokens
 
 
@@ -59,8 +64,31 @@ def load_dinov3(path: str | Path, config: EncoderConfig) -> DINOv3ViTModel:
     return load_checked(DINOv3ViTModel, path, what="encoder", expected=expected, attn_implementation="sdpa")
 
 
+class ConvStem(nn.Sequential):
+    """Early convolutions in the place of DINOv3's patch embedding: (B, 3, H, W) -> (B, hidden, H / p, W / p)."""
+
+    def __init__(self, patch_size: int, channels: tuple[int, ...], hidden_size: int) -> None:
+        layers: list[nn.Module] = []
+        in_channels = 3
+        for out_channels in channels:
+            layers += [nn.Conv2d(in_channels, out_channels, 4, stride=2, padding=1), nn.GELU()]
+            in_channels = out_channels
+        layers.append(nn.Conv2d(in_channels, hidden_size, 1))
+        super().__init__(*layers)
+        if 2 ** len(channels) != patch_size:  # EnfoldConfig refuses this first; a stem built alone is checked here
+            raise ValueError(f"{len(channels)} stride-2 layers downsample by {2 ** len(channels)}, not {patch_size}")
+
+    @property
+    def weight(self) -> torch.Tensor:
+        """DINOv3ViTEmbeddings casts its input to `patch_embeddings.weight.dtype`."""
+        return self[-1].weight
+
+
 class PredictiveEncoder(nn.Module):
-    def __init__(self, config: EncoderConfig, text_dim: int, canvas_size: tuple[int, int]) -> None:
+    def __init__(
+        self, config: EncoderConfig, text_dim: int, canvas_size: tuple[int, int], multi_level: bool = True
+    ) -> None:
+        """`multi_level=False` (action-only: no prediction head) skips the taps and their norm."""
         super().__init__()
         self.config = config
         self.canvas_size = canvas_size
@@ -71,10 +99,10 @@ class PredictiveEncoder(nn.Module):
         # RoPE coordinate jitter/rescale is a pretraining augmentation; fine-tuning sees fixed robot cameras.
         self.vit.config.pos_embed_shift = self.vit.config.pos_embed_jitter = self.vit.config.pos_embed_rescale = None
         self.vit.embeddings.mask_token.requires_grad_(False)  # masked-image pretraining only; never used here
+        if config.stem == "conv":
+            self.vit.embeddings.patch_embeddings = ConvStem(config.patch_size, config.stem_channels, config.hidden_size)
         self.text_proj = nn.Linear(text_dim, config.hidden_size)
-        self.multi_level_norm = nn.LayerNorm(len(config.tap_layers) * config.hidden_size)
-        self.z_proj = nn.Linear(config.hidden_size, config.z_dim)
-        self.z_norm = nn.LayerNorm(config.z_dim)
+        self.multi_level_norm = nn.LayerNorm(len(config.tap_layers) * config.hidden_size) if multi_level else None
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -92,10 +120,9 @@ class PredictiveEncoder(nn.Module):
             if index == self.config.text_insert_layer:
                 hidden = torch.cat([hidden[:, :num_prefix], text, hidden[:, num_prefix:]], dim=1)
             hidden = layer(hidden, position_embeddings=rope)
-            if index in self.config.tap_layers:
+            if index in self.config.tap_layers and self.multi_level_norm is not None:
                 taps.append(hidden[:, -num_patches:])
-        patches = self.vit.norm(hidden)[:, -num_patches:]
-        z = self.z_norm(self.z_proj(patches))
-        multi_level = self.multi_level_norm(torch.cat(taps, dim=-1))
+        z = self.vit.norm(hidden)[:, -num_patches:]
+        multi_level = self.multi_level_norm(torch.cat(taps, dim=-1)) if taps else None
         p = self.config.patch_size
         return EncoderOutput(z=z, multi_level=multi_level, grid=(canvas.shape[-2] // p, canvas.shape[-1] // p))

@@ -24,7 +24,7 @@ from .action_head import ActionHead
 from .config import EnfoldConfig, ViewLayout
 from .encoder import PredictiveEncoder
 from .flow import FlowSchedule, add_noise, euler_sample, velocity_target
-from .generator import VideoGenerator
+from .generator import GeneratorOutput, VideoGenerator
 from .losses import action_loss, g2r_loss, g2r_target, r2g_loss
 from .prediction_head import PredictionHead
 from .text_encoder import CachedTextEncoder, HFTextEncoder, TextFeatures, build_text_encoder
@@ -34,7 +34,26 @@ CONTROL: tuple[str, ...] = ("encoder", "action_head")
 FULL: tuple[str, ...] = ("encoder", "action_head", "prediction_head", "generator", "vae")
 WEIGHTS_NAME = "model.safetensors"
 CONFIG_NAME = "config.json"
-FORMAT_VERSION = "enfold-1"
+# enfold-2: z is the final DINOv3 block's patch tokens at the encoder's width, read through each consumer's own
+# projection (enfold-1 had a frozen, randomly initialised encoder.z_proj/z_norm in between).
+FORMAT_VERSION = "enfold-2"
+
+
+class CheckpointFormatError(ValueError):
+    """An Enfold checkpoint written in another format version than this library reads."""
+
+
+def check_checkpoint_format(weights: str | Path) -> None:
+    """Refuse a model.safetensors of another Enfold format, before its config or tensors are read."""
+    with safe_open(weights, framework="pt", device="cpu") as f:
+        found = (f.metadata() or {}).get("format")
+    if found != FORMAT_VERSION:
+        why = {"enfold-1": " (z went through a frozen random projection that enfold-2 removed)"}.get(found, "")
+        raise CheckpointFormatError(
+            f"{weights} is an Enfold checkpoint of format {found!r}{why}; this version reads {FORMAT_VERSION!r}: "
+            "train it again with this version (the weights cannot be converted: the action head and the generator "
+            "read z at another width)"
+        )
 
 
 @dataclass
@@ -112,32 +131,31 @@ class Enfold(nn.Module):
         super().__init__()
         self.config = config
         components = training_components(config) if components is None else tuple(components)
-        self.components = tuple(c for c in FULL if c in set(components))
         unknown = set(components) - set(FULL)
-        if unknown or not set(CONTROL) <= set(self.components):
+        if unknown or not set(CONTROL) <= set(components):
             raise ValueError(f"components must include {CONTROL} and be among {FULL}, got {tuple(components)}")
+        has_prediction_head = config.loss.variant != "action-only"  # action-only: nothing reads the multi-level taps
+        self.components = tuple(
+            c for c in FULL if c in set(components) and (has_prediction_head or c != "prediction_head")
+        )
         c = config
-        self.encoder = PredictiveEncoder(c.encoder, c.text.pooled_dim, c.canvas_size)
-        self.action_head = ActionHead(c.action_head, c.encoder.z_dim, c.temporal.action_horizon)
+        self.encoder = PredictiveEncoder(c.encoder, c.text.pooled_dim, c.canvas_size, multi_level=has_prediction_head)
+        self.action_head = ActionHead(c.action_head, c.encoder.hidden_size, c.temporal.action_horizon)
         if "prediction_head" in self.components:
             self.prediction_head = PredictionHead(
                 c.prediction_head, c.multi_level_dim, c.g2r_target_dim, c.encoder_grid, c.generator_grid
             )
         if "generator" in self.components:
-            self.generator = VideoGenerator(c.generator, c.vae.z_dim, c.text.token_dim, c.encoder.z_dim)
+            z_dim = None if c.loss.variant == "video-only" else c.encoder.hidden_size  # the video-only G sees no z
+            self.generator = VideoGenerator(c.generator, c.vae.z_dim, c.text.token_dim, z_dim)
             self.generator_schedule = FlowSchedule(shift=c.generator.flow_shift)
         if "vae" in self.components:
             self.vae = VideoVAE(c.vae)
-        if c.loss.variant != "action-only":
-            # Eq. (gradient_flow) reads z only detached (generator, action head) and trains U through the multi-level
-            # tokens, so the last norm and the z projection never receive a gradient: they stay as initialised (a
-            # fixed projection of trained features) and are frozen so DDP does not wait for their gradients.
-            for module in (self.encoder.vit.norm, self.encoder.z_proj, self.encoder.z_norm):
-                module.requires_grad_(False)
-        else:
-            self.encoder.multi_level_norm.requires_grad_(False)  # no prediction head reads the multi-level tokens
-        if c.loss.variant == "video-only" and "generator" in self.components:
-            self.generator.z_proj.requires_grad_(False)  # never used: the video-only generator sees no z
+        if has_prediction_head:
+            # Eq. (gradient_flow) reads z only detached and trains U through the multi-level tokens, so no loss
+            # reaches DINOv3's final norm: it stays as loaded (pretrained) or as initialised (the identity affine of a
+            # fresh LayerNorm, i.e. a plain normalisation), frozen so that DDP does not wait for its gradient.
+            self.encoder.vit.norm.requires_grad_(False)
         self._text_encoder = text_encoder
 
     # --- inputs ---------------------------------------------------------------------------------------------------
@@ -154,7 +172,7 @@ class Enfold(nn.Module):
 
     @property
     def device(self) -> torch.device:
-        return self.encoder.z_proj.weight.device
+        return self.encoder.text_proj.weight.device
 
     def encode_text(self, instruction: str | list[str] | None, batch_size: int) -> TextFeatures:
         if instruction is None:
@@ -193,12 +211,36 @@ class Enfold(nn.Module):
 
     # --- training -------------------------------------------------------------------------------------------------
 
-    def forward(self, batch: EnfoldBatch, generator: torch.Generator | None = None) -> Losses:
-        """A training step's forward, so that DDP/FSDP wrappers see it: `compute_losses`."""
-        return self.compute_losses(batch, generator)
+    def forward(
+        self, batch: EnfoldBatch, generator: torch.Generator | None = None, generator_only: bool = False
+    ) -> Losses:
+        """A training step's forward, so that DDP/FSDP wrappers see it: `compute_losses`, or with `generator_only`
+        the teacher's warm-up (`warmup_losses`)."""
+        return self.warmup_losses(batch, generator) if generator_only else self.compute_losses(batch, generator)
+
+    def warmup_losses(self, batch: EnfoldBatch, generator: torch.Generator | None = None) -> Losses:
+        """The teacher's pretraining, before joint training: R2G of the video-only generator, and nothing else runs.
+
+        The paper's generator arrives pretrained (Cosmos); a preset without one pretrains it here, so that the G2R
+        targets of joint training are a trained generator's states from its first step."""
+        cfg = self.config
+        if cfg.loss.variant != "video-only" or "generator" not in self.components:
+            raise ValueError(f"the generator warm-up trains the video-only generator, not variant {cfg.loss.variant!r}")
+        self._check_views(batch.views)
+        batch_size = next(iter(batch.views.values())).shape[0]
+        text = batch.text.to(self.device) if batch.text is not None else self.encode_text(batch.instruction, batch_size)
+        with torch.no_grad():  # frozen VAE
+            latents = self._future_latents(batch)
+        sigmas = self.generator_schedule.sample_training_sigmas(batch_size, self.device, generator)
+        noise = _randn_like(latents, generator)
+        out = self._teacher_forced(latents, sigmas, noise, text, z=None, taps=())
+        loss_r2g = r2g_loss(out.velocity[:, :, 1:], velocity_target(latents, noise)[:, :, 1:])
+        zero = loss_r2g.new_zeros(())
+        return Losses(total=loss_r2g, g2r=zero, r2g=loss_r2g, action=zero)
 
     def compute_losses(self, batch: EnfoldBatch, generator: torch.Generator | None = None) -> Losses:
-        """L = L_G2R + lambda_R2G L_R2G + lambda_task L_task with the gradient routes of Eq. (gradient_flow)."""
+        """L = lambda_G2R L_G2R + lambda_R2G L_R2G + lambda_task L_task (all 1 in the paper) with the gradient routes
+        of Eq. (gradient_flow)."""
         cfg = self.config
         needed = training_components(cfg)
         if not set(needed) <= set(self.components):
@@ -223,11 +265,7 @@ class Enfold(nn.Module):
                 latents = self._future_latents(batch)
             sigmas = self.generator_schedule.sample_training_sigmas(batch_size, device, generator)
             noise = _randn_like(latents, generator)
-            frame_sigmas, condition_mask = self._frame_conditioning(sigmas, latents)
-            noisy = torch.where(condition_mask.bool(), latents, add_noise(latents, noise, sigmas))
-            out = self.generator(
-                noisy, frame_sigmas, condition_mask, text.tokens, text.mask, z_for_generator, taps=cfg.teacher_taps
-            )
+            out = self._teacher_forced(latents, sigmas, noise, text, z_for_generator, cfg.teacher_taps)
             num_condition_tokens = latents.shape[-2] * latents.shape[-1] // _spatial_patch(cfg)
             target = g2r_target(out.taps, num_condition_tokens).detach()  # sg(r_t^G)
             prediction = self.prediction_head(encoded.multi_level, sigmas)
@@ -249,8 +287,22 @@ class Enfold(nn.Module):
         is_pad = batch.action_is_pad.to(device) if batch.action_is_pad is not None else None
         loss_action = action_loss(action_velocity, velocity_target(actions, action_noise), is_pad)
 
-        total = loss_g2r + cfg.loss.lambda_r2g * loss_r2g + cfg.loss.lambda_task * loss_action
+        total = cfg.loss.lambda_g2r * loss_g2r + cfg.loss.lambda_r2g * loss_r2g + cfg.loss.lambda_task * loss_action
         return Losses(total=total, g2r=loss_g2r, r2g=loss_r2g, action=loss_action)
+
+    def _teacher_forced(
+        self,
+        latents: torch.Tensor,
+        sigmas: torch.Tensor,
+        noise: torch.Tensor,
+        text: TextFeatures,
+        z: torch.Tensor | None,
+        taps: tuple[int, ...],
+    ) -> GeneratorOutput:
+        """One generator pass over the real future noised to `sigmas`, the conditioning frame kept clean."""
+        frame_sigmas, condition_mask = self._frame_conditioning(sigmas, latents)
+        noisy = torch.where(condition_mask.bool(), latents, add_noise(latents, noise, sigmas))
+        return self.generator(noisy, frame_sigmas, condition_mask, text.tokens, text.mask, z, taps=taps)
 
     def _check_batch(self, batch: EnfoldBatch) -> None:
         cfg = self.config
@@ -367,7 +419,7 @@ class Enfold(nn.Module):
             raise RuntimeError("imagine needs the generator and the VAE; load the full checkpoint, not the control one")
         canvas, _, batch_size = self._observation(observation)
         text = self.encode_text(instruction, batch_size)
-        z = self.encoder(canvas, text.pooled).z
+        z = self.encoder(canvas, text.pooled).z if self.generator.z_proj is not None else None  # video-only: no z
         condition = self.vae.encode(canvas.unsqueeze(2))  # the causal VAE encodes the first frame on its own
         b, c, _, h, w = condition.shape
         noise = torch.randn((b, c, self.config.latent_frames - 1, h, w), generator=generator).to(condition)
@@ -415,6 +467,7 @@ class Enfold(nn.Module):
         weights = directory / WEIGHTS_NAME
         if not weights.is_file():
             raise FileNotFoundError(f"{directory} is not an Enfold checkpoint: {WEIGHTS_NAME} is missing")
+        check_checkpoint_format(weights)
         config = _without_pretrained_paths(EnfoldConfig.load(directory / CONFIG_NAME))
         with torch.device(device):
             model = cls(config, components, text_encoder=text_encoder)

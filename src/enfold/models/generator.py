@@ -83,23 +83,25 @@ def latent_padding_mask(
 
 
 class VideoGenerator(nn.Module):
-    def __init__(self, config: GeneratorConfig, latent_channels: int, text_token_dim: int, z_dim: int) -> None:
+    def __init__(self, config: GeneratorConfig, latent_channels: int, text_token_dim: int, z_dim: int | None) -> None:
+        """`z_dim`: the width of the z tokens it is conditioned on (R2G); None builds the video-only generator."""
         super().__init__()
         self.config = config
         kwargs = cosmos_kwargs(config, latent_channels, text_token_dim)
+        # R2G: z tokens projected to the cross-attention width (trained by R2G) and appended to the text context.
+        self.z_proj = nn.Linear(z_dim, config.text_embed_dim) if z_dim is not None else None
         if config.pretrained:
             self.transformer = load_cosmos(config.pretrained, kwargs)
-            self.missing_from_checkpoint = ["z_proj.weight", "z_proj.bias"]
-            logger.warning(
-                "generator checkpoint %s lacks (freshly initialised): %s",
-                config.pretrained,
-                ", ".join(self.missing_from_checkpoint),
-            )
+            self.missing_from_checkpoint = ["z_proj.weight", "z_proj.bias"] if self.z_proj is not None else []
+            if self.missing_from_checkpoint:
+                logger.warning(
+                    "generator checkpoint %s lacks (freshly initialised): %s",
+                    config.pretrained,
+                    ", ".join(self.missing_from_checkpoint),
+                )
         else:
             self.transformer = CosmosTransformer3DModel(**kwargs)
             self.missing_from_checkpoint = []
-        # R2G: z tokens projected to the cross-attention width and appended to the text context.
-        self.z_proj = nn.Linear(z_dim, config.text_embed_dim)
 
     def forward(
         self,
@@ -114,7 +116,7 @@ class VideoGenerator(nn.Module):
     ) -> GeneratorOutput:
         """latents: (B, C, T, h, w), the clean conditioning frame(s) and the noisy future; frame_sigmas: (B, T);
         condition_mask: (B, 1, T, h, w), 1 on clean frames; text_tokens/mask: (B, L, D)/(B, L); z: (B, N, z_dim),
-        or None for the video-only generator; taps: the blocks whose outputs are returned."""
+        or None (the video-only generator); taps: the blocks whose outputs are returned."""
         tf = self.transformer
         batch, _, frames, height, width = latents.shape
         p_t, p_h, p_w = tf.config.patch_size
@@ -139,6 +141,8 @@ class VideoGenerator(nn.Module):
         # 3. context: projected text tokens followed by projected z tokens
         context, context_mask = tf.crossattn_proj(text_tokens.to(hidden.dtype)), text_mask.bool()
         if z is not None:
+            if self.z_proj is None:
+                raise ValueError("this generator was built video-only (no z projection) and takes no z")
             context = torch.cat([context, self.z_proj(z.to(hidden.dtype))], dim=1)
             context_mask = torch.cat([context_mask, context_mask.new_ones(batch, z.shape[1])], dim=1)
         attention_mask = context_mask[:, None, None, :]

@@ -9,8 +9,8 @@ from .enfold import FULL, Enfold, _without_pretrained_paths
 from .text_encoder import resolve_text_source
 
 
-def _count(module: torch.nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())
+def _count(module: torch.nn.Module | None) -> int:
+    return 0 if module is None else sum(p.numel() for p in module.parameters())
 
 
 def meta_model(config: EnfoldConfig) -> Enfold:
@@ -23,7 +23,7 @@ def parameter_counts(config: EnfoldConfig) -> dict[str, int]:
     model = meta_model(config)
     counts = {
         "encoder U (DINOv3 ViT)": _count(model.encoder.vit),
-        "encoder U projections (text, z, multi-level norm)": _count(model.encoder) - _count(model.encoder.vit),
+        "encoder U projections (text, multi-level norm)": _count(model.encoder) - _count(model.encoder.vit),
         "prediction head F": _count(model.prediction_head),
         "generator G (Cosmos transformer)": _count(model.generator.transformer),
         "generator G z projection (R2G)": _count(model.generator.z_proj),

@@ -5,7 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from diffusers import AutoencoderKLWan
+from diffusers.models.autoencoders.autoencoder_kl_wan import WanCausalConv3d
 from torch import nn
 
 from .config import VAEConfig
@@ -16,7 +18,7 @@ def wan_vae(config: VAEConfig) -> AutoencoderKLWan:
     kwargs = {}
     if config.z_dim != 16:  # Wan's published latent statistics are for 16 channels; a new VAE starts neutral
         kwargs = {"latents_mean": [0.0] * config.z_dim, "latents_std": [1.0] * config.z_dim}
-    return AutoencoderKLWan(
+    vae = AutoencoderKLWan(
         base_dim=config.base_dim,
         z_dim=config.z_dim,
         dim_mult=list(config.dim_mult),
@@ -24,6 +26,7 @@ def wan_vae(config: VAEConfig) -> AutoencoderKLWan:
         temperal_downsample=list(config.temporal_downsample),
         **kwargs,
     )
+    return with_single_frame_convolutions(vae)
 
 
 def load_wan_vae(path: str | Path, config: VAEConfig) -> AutoencoderKLWan:
@@ -34,7 +37,29 @@ def load_wan_vae(path: str | Path, config: VAEConfig) -> AutoencoderKLWan:
         "num_res_blocks": config.num_res_blocks,
         "temperal_downsample": list(config.temporal_downsample),
     }
-    return load_checked(AutoencoderKLWan, path, what="VAE", expected=expected, subfolder="vae")
+    return with_single_frame_convolutions(
+        load_checked(AutoencoderKLWan, path, what="VAE", expected=expected, subfolder="vae")
+    )
+
+
+class SingleFrameCausalConv3d(WanCausalConv3d):
+    """Wan's causal 3D convolution that runs a lone frame with nothing cached before it (an image, the first frame of
+    a clip) as the 2D convolution it then is: its causal padding frames are zeros, so only the kernel's last temporal
+    slice meets data and the other slices get no gradient. The same numbers (tested) for a third of the work."""
+
+    def forward(self, x: torch.Tensor, cache_x: torch.Tensor | None = None) -> torch.Tensor:
+        if x.shape[2] != 1 or cache_x is not None or self._padding[4] != self.kernel_size[0] - 1:
+            return super().forward(x, cache_x)
+        spatial = F.pad(x[:, :, 0], self._padding[:4])  # (left, right, top, bottom)
+        return F.conv2d(spatial, self.weight[:, :, -1], self.bias, self.stride[1:]).unsqueeze(2)
+
+
+def with_single_frame_convolutions(vae: AutoencoderKLWan) -> AutoencoderKLWan:
+    """`vae` with every causal convolution a SingleFrameCausalConv3d (same weights, same state dict)."""
+    for module in vae.modules():
+        if type(module) is WanCausalConv3d:
+            module.__class__ = SingleFrameCausalConv3d
+    return vae
 
 
 class VideoVAE(nn.Module):

@@ -3,6 +3,7 @@
     RUN_DIR/checkpoints/step-000500/   config.json, model.safetensors, norm_stats.json, training_state/
                                        (optimizer.pt, scheduler.pt, rng.pt + rng.json, state.json[, ema.safetensors])
     RUN_DIR/control/                   config.json, model.safetensors (encoder + action head), norm_stats.json
+                                       [, env_config.json: how the simulator rendered the training data]
 
 A checkpoint is written into `step-XXXXXX.tmp`, every file fsynced, then renamed: a crash at any moment leaves the
 previous checkpoints as they were, and a `.tmp` directory that is never read.
@@ -23,8 +24,10 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from ..data.lerobot import LeRobotDataset
 from ..data.stats import Normalizer
-from ..models.enfold import CONTROL, WEIGHTS_NAME, Enfold
+from ..models.enfold import CONTROL, WEIGHTS_NAME, Enfold, check_checkpoint_format
+from ..policy import ENV_CONFIG_NAME
 
 CHECKPOINTS = "checkpoints"
 CONTROL_DIR = "control"
@@ -141,6 +144,7 @@ def load_training_state(
     """Restore weights, optimizer, scheduler and RNG in place from `checkpoint`; returns its state and EMA."""
     training = checkpoint / STATE_DIR
     try:
+        check_checkpoint_format(checkpoint / WEIGHTS_NAME)
         weights = load_file(checkpoint / WEIGHTS_NAME)
         model.load_state_dict({k: v for k, v in weights.items() if k.split(".")[0] in model.components})
         optimizer.load_state_dict(torch.load(training / "optimizer.pt", weights_only=True))
@@ -153,10 +157,26 @@ def load_training_state(
     return state, ema
 
 
+def recorded_env_config(dataset: LeRobotDataset) -> dict[str, Any] | None:
+    """A simulated dataset's rendering settings from its collection record (meta/enfold_collection.json), as
+    `export_control` stores them; a record older than the field means MetaWorld's own scene camera."""
+    record = dataset.extra_meta("enfold_collection.json")
+    if record is None:
+        return None
+    return {"benchmark": record.get("benchmark"), "config": record.get("env_config", {"scene_fovy": None})}
+
+
 def export_control(
-    run_dir: str | Path, model: Enfold, normalizer: Normalizer, ema: dict[str, torch.Tensor] | None = None
+    run_dir: str | Path,
+    model: Enfold,
+    normalizer: Normalizer,
+    ema: dict[str, torch.Tensor] | None = None,
+    env_config: dict[str, Any] | None = None,
 ) -> Path:
-    """RUN_DIR/control: encoder + action head (EMA weights where kept) + stats, replaced atomically."""
+    """RUN_DIR/control: encoder + action head (EMA weights where kept) + stats, replaced atomically.
+
+    ``env_config`` ({"benchmark": ..., "config": ...}, from a simulated dataset's collection record) tells
+    evaluation how the training images were rendered (camera, field of view), so it renders the same ones."""
     run_dir = Path(run_dir)
     final, tmp = run_dir / CONTROL_DIR, run_dir / (CONTROL_DIR + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -169,6 +189,8 @@ def export_control(
         if ema is not None:
             model.load_state_dict(backup, strict=False)
     normalizer.save(tmp / "norm_stats.json")
+    if env_config is not None:
+        (tmp / ENV_CONFIG_NAME).write_text(json.dumps(env_config, indent=2) + "\n")
     _fsync_dir_tree(tmp)
     old = run_dir / (CONTROL_DIR + ".old")
     shutil.rmtree(old, ignore_errors=True)

@@ -1,9 +1,10 @@
 """`enfold train`: the whole model of the core issue on a LeRobot dataset, one process or many (Accelerate).
 
-The step, in one place (`train`): draw a batch in a seeded, resumable order; run `model(batch)` (one encoder pass,
-one generator pass, three losses, the paper's stop-gradients); stop on a non-finite loss; backward; clip; AdamW;
-cosine schedule; EMA; log; checkpoint atomically. Noise and timesteps of each step come from a generator seeded by
-(seed, step, micro-batch, rank), so a resumed run draws exactly what an uninterrupted one would.
+`train` is the loop (step, log, checkpoint, export). `train_step` is one step: draw a batch in a seeded, resumable
+order; augment it; run `model(batch)` (one encoder pass, one generator pass, three losses, the paper's
+stop-gradients); stop on a non-finite loss; backward; clip; AdamW; cosine schedule; EMA. Noise and timesteps of
+each step come from a generator seeded by (seed, step, micro-batch, rank), so a resumed run draws exactly what an
+uninterrupted one would.
 """
 
 from __future__ import annotations
@@ -13,22 +14,26 @@ import dataclasses
 import json
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 
+from ..data.augment import random_shift
 from ..data.lerobot import DatasetError, LeRobotDataset
 from ..data.stats import Normalizer
 from ..data.windows import EnfoldWindows, FrameCache, check_dataset_fits, normalizer_from_dataset, windows_loader
-from ..models.config import EnfoldConfig, get_preset
-from ..models.enfold import CONTROL, Enfold
+from ..models.config import EnfoldConfig, apply_overrides, get_preset
+from ..models.enfold import CONTROL, WEIGHTS_NAME, Enfold, EnfoldBatch, check_checkpoint_format
 from .checkpoint import (
     CheckpointError,
     TrainingState,
     export_control,
     list_checkpoints,
     load_training_state,
+    recorded_env_config,
     save_checkpoint,
 )
 from .metrics import LOSS_KEYS, MetricsLogger
@@ -62,6 +67,7 @@ class TrainConfig:
     gradient_checkpointing: bool = False
     ema_decay: float | None = None  # EMA of the encoder and action head, used by the control export
     variant: str | None = None  # an ablation of LossConfig.variant
+    overrides: tuple[str, ...] = ()  # "dotted.key=value" changes to the preset (models.config.apply_overrides)
     vae: str | None = None  # a trained VAE directory (the VAE stage's output)
     init_from: str | None = None  # load the generator (and VAE) from an Enfold checkpoint, e.g. the warm-up's
     latent_cache: str | None = None
@@ -86,7 +92,7 @@ class TrainResult:
 
 
 def model_config(cfg: TrainConfig) -> EnfoldConfig:
-    config = get_preset(cfg.preset)
+    config = apply_overrides(get_preset(cfg.preset), cfg.overrides)
     loss = config.loss
     if cfg.variant:
         loss = dataclasses.replace(loss, variant=cfg.variant)
@@ -163,7 +169,103 @@ def _first_nonfinite(losses) -> tuple[str, float] | None:
     return None
 
 
+@dataclass
+class _Run:
+    """What one training invocation holds between steps (built by `_prepare`)."""
+
+    cfg: TrainConfig
+    config: EnfoldConfig
+    accelerator: Any
+    run_dir: Path
+    dataset: LeRobotDataset
+    normalizer: Normalizer
+    windows: EnfoldWindows
+    model: Enfold  # the unwrapped model (EMA, checkpoints, export)
+    ddp_model: Any  # what accelerate prepared (DDP/FSDP wrapper, or the model itself)
+    parameters: list[torch.nn.Parameter]
+    optimizer: Any
+    scheduler: Any
+    ema: dict[str, torch.Tensor] | None
+    state: TrainingState
+    total_steps: int
+    global_batch: int
+    per_rank: int
+    last_checkpoint: Path | None
+
+    @property
+    def main(self) -> bool:
+        return self.accelerator.is_main_process
+
+
 def train(cfg: TrainConfig) -> TrainResult:
+    """Train until the step budget (or `stop_after` more steps), checkpointing; export the control weights."""
+    run = _prepare(cfg)
+    state = run.state
+    logger = MetricsLogger(run.run_dir, cfg.wandb_project, dataclasses.asdict(cfg), state.step) if run.main else None
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=run.total_steps, initial=state.step, desc=f"train {cfg.stage}", unit="step",
+               disable=not (run.main and cfg.progress))  # fmt: skip
+    stream, window, first, last = _batches(run), [], None, {}
+    clock = {"started": time.perf_counter(), "logged": time.perf_counter(), "samples": state.samples_seen}
+    stop_at = min(run.total_steps, state.step + cfg.stop_after) if cfg.stop_after else run.total_steps
+    try:
+        while state.step < stop_at:
+            last = train_step(run, stream)
+            window.append(last)
+            first = first or last
+            bar.update(1)
+            if state.step % cfg.log_every == 0 or state.step == run.total_steps:
+                _log(run, window, clock, bar, logger)
+                window = []
+            if state.step % cfg.save_every == 0 or state.step == stop_at:
+                _save(run)
+    finally:
+        bar.close()
+        if logger:
+            logger.close()
+    control = None
+    if run.main:
+        unwrapped = run.accelerator.unwrap_model(run.ddp_model)
+        control = export_control(run.run_dir, unwrapped, run.normalizer, run.ema, recorded_env_config(run.dataset))
+    run.accelerator.wait_for_everyone()
+    wall = time.perf_counter() - clock["started"]
+    return TrainResult(run.run_dir, state.step, first or {}, last, wall, run.last_checkpoint, control)
+
+
+def train_step(run: _Run, stream: Iterator[EnfoldBatch]) -> dict[str, float]:
+    """One optimizer step: per micro-batch augment, forward (one encoder and one generator pass, the three losses),
+    stop on a non-finite loss, backward; then clip, AdamW, schedule, EMA. Returns the step's mean losses."""
+    cfg, state, accelerator = run.cfg, run.state, run.accelerator
+    sums = dict.fromkeys(("total", *LOSS_KEYS), 0.0)
+    for micro in range(cfg.grad_accum):
+        batch = next(stream)
+        sync = contextlib.nullcontext() if micro == cfg.grad_accum - 1 else accelerator.no_sync(run.ddp_model)
+        with sync, accelerator.autocast():
+            noise = _step_generator(cfg.seed, state.step, micro, accelerator.process_index)
+            batch = random_shift(batch, run.config.training.random_shift, noise)
+            losses = run.ddp_model(batch, generator=noise, generator_only=cfg.stage == "generator-warmup")
+            _stop_if_not_finite(run, losses)
+            accelerator.backward(losses.total / cfg.grad_accum)
+        for key in sums:
+            sums[key] += float(getattr(losses, key).detach()) / cfg.grad_accum
+        state.batches_in_epoch += 1
+    accelerator.clip_grad_norm_(run.parameters, cfg.max_grad_norm)
+    run.optimizer.step()
+    run.scheduler.step()
+    run.optimizer.zero_grad(set_to_none=True)
+    state.step += 1
+    state.samples_seen += run.global_batch
+    if run.ema is not None:
+        with torch.no_grad():
+            for key, value in run.model.state_dict().items():
+                if key in run.ema:
+                    run.ema[key].lerp_(value.float(), 1.0 - cfg.ema_decay)
+    return sums
+
+
+def _prepare(cfg: TrainConfig) -> _Run:
+    """Check the arguments and the dataset, build the model, data, optimizer and schedule; restore a resumed run."""
     if cfg.stage not in STAGES:
         raise ValueError(f"stage must be one of {STAGES}, got {cfg.stage!r}")
     accelerator = _accelerator(cfg)
@@ -208,8 +310,10 @@ def train(cfg: TrainConfig) -> TrainResult:
     windows = EnfoldWindows(dataset, config, normalizer, frame_cache=frame_cache, **latent_cache)
     if EpochOrder.batches_per_epoch(len(windows), world, per_rank) == 0:
         raise DatasetError(f"{cfg.dataset}: {len(windows)} windows cannot fill one batch of {global_batch}")
-    trained = model.generator if cfg.stage == "generator-warmup" else model
-    parameters = [p for p in trained.parameters() if p.requires_grad]
+    if cfg.stage == "generator-warmup":  # the generator alone trains; nothing else runs (DDP sees no idle weights)
+        for name, module in model.named_children():
+            module.requires_grad_(name == "generator")
+    parameters = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(
         parameters,
         lr=cfg.learning_rate or training.learning_rate,
@@ -239,115 +343,71 @@ def train(cfg: TrainConfig) -> TrainResult:
         ema = saved_ema if saved_ema is not None else ema
     model.train()
     ddp_model, optimizer = accelerator.prepare(model, optimizer)
-    main = accelerator.is_main_process
-    if main:
+    if accelerator.is_main_process:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "run_config.json").write_text(
             json.dumps({"train": dataclasses.asdict(cfg), "model": config.to_dict()}, indent=2) + "\n"
         )
-    logger = MetricsLogger(run_dir, cfg.wandb_project, dataclasses.asdict(cfg), state.step) if main else None
+    return _Run(
+        cfg, config, accelerator, run_dir, dataset, normalizer, windows, model, ddp_model, parameters, optimizer,
+        scheduler, ema, state, total_steps, global_batch, per_rank, checkpoints[-1] if checkpoints else None,
+    )  # fmt: skip
 
-    def batches():
-        """Batches from the saved data position on, epoch after epoch."""
-        while True:
-            sampler = EpochOrder(len(windows), cfg.seed, state.epoch, rank, world, per_rank, state.batches_in_epoch)
-            yield from windows_loader(windows, per_rank, sampler=sampler, num_workers=cfg.num_workers, drop_last=True)
-            state.epoch, state.batches_in_epoch = state.epoch + 1, 0
 
-    from tqdm.auto import tqdm
+def _batches(run: _Run) -> Iterator[EnfoldBatch]:
+    """Batches from the saved data position on, epoch after epoch."""
+    cfg, state, accelerator = run.cfg, run.state, run.accelerator
+    rank, world = accelerator.process_index, accelerator.num_processes
+    while True:
+        sampler = EpochOrder(len(run.windows), cfg.seed, state.epoch, rank, world, run.per_rank, state.batches_in_epoch)
+        yield from windows_loader(
+            run.windows, run.per_rank, sampler=sampler, num_workers=cfg.num_workers, drop_last=True
+        )
+        state.epoch, state.batches_in_epoch = state.epoch + 1, 0
 
-    bar = tqdm(
-        total=total_steps,
-        initial=state.step,
-        desc=f"train {cfg.stage}",
-        unit="step",
-        disable=not (main and cfg.progress),
-    )
-    stream, window, first, last_checkpoint = batches(), [], None, checkpoints[-1] if checkpoints else None
-    sums: dict[str, float] = {}  # the last step's losses (none when a finished run is resumed)
-    started = last_log = time.perf_counter()
-    samples_at_log = state.samples_seen
-    try:
-        stop_at = min(total_steps, state.step + cfg.stop_after) if cfg.stop_after else total_steps
-        while state.step < stop_at:
-            sums = dict.fromkeys(("total", *LOSS_KEYS), 0.0)
-            for micro in range(cfg.grad_accum):
-                batch = next(stream)
-                sync = contextlib.nullcontext() if micro == cfg.grad_accum - 1 else accelerator.no_sync(ddp_model)
-                with sync, accelerator.autocast():
-                    losses = ddp_model(batch, generator=_step_generator(cfg.seed, state.step, micro, rank))
-                    bad = _first_nonfinite(losses)
-                    flag = torch.tensor([0.0 if bad else 1.0], device=accelerator.device)
-                    if accelerator.reduce(flag, reduction="min").item() < 1.0:
-                        where = (
-                            f"the last good checkpoint is {last_checkpoint}"
-                            if last_checkpoint
-                            else "no checkpoint was written yet"
-                        )
-                        what = f"{bad[0]} loss is {bad[1]}" if bad else "a loss on another process is not finite"
-                        raise NonFiniteLossError(f"{what} at step {state.step}; stopped before the update ({where})")
-                    objective = losses.r2g if cfg.stage == "generator-warmup" else losses.total
-                    accelerator.backward(objective / cfg.grad_accum)
-                for key in sums:
-                    sums[key] += float(getattr(losses, key).detach()) / cfg.grad_accum
-                state.batches_in_epoch += 1
-            accelerator.clip_grad_norm_(parameters, cfg.max_grad_norm)
-            optimizer.step()
-            scheduler.step()
-            optimizer.zero_grad(set_to_none=True)
-            state.step += 1
-            state.samples_seen += global_batch
-            if ema is not None:
-                with torch.no_grad():
-                    for key, value in model.state_dict().items():
-                        if key in ema:
-                            ema[key].lerp_(value.float(), 1.0 - cfg.ema_decay)
-            window.append(sums)
-            first = first or sums
-            bar.update(1)
-            if state.step % cfg.log_every == 0 or state.step == total_steps:
-                now = time.perf_counter()
-                rate = (state.samples_seen - samples_at_log) / max(now - last_log, 1e-9)
-                mean = {k: sum(w[k] for w in window) / len(window) for k in sums}
-                bar.set_postfix(
-                    g2r=f"{mean['g2r']:.3f}", r2g=f"{mean['r2g']:.3f}", act=f"{mean['action']:.3f}", sps=f"{rate:.1f}"
-                )
-                if logger:
-                    logger.log(
-                        state.step,
-                        {
-                            **{f"loss/{k}": v for k, v in mean.items()},
-                            "lr": scheduler.get_last_lr()[0],
-                            "samples_per_s": rate,
-                            "epoch": state.epoch,
-                            "elapsed_s": now - started,
-                        },
-                    )
-                window, last_log, samples_at_log = [], now, state.samples_seen
-            if state.step % cfg.save_every == 0 or state.step == stop_at:
-                accelerator.wait_for_everyone()
-                if main:
-                    unwrapped = accelerator.unwrap_model(ddp_model)
-                    last_checkpoint = save_checkpoint(
-                        run_dir,
-                        unwrapped,
-                        normalizer,
-                        optimizer.optimizer if hasattr(optimizer, "optimizer") else optimizer,
-                        scheduler,
-                        state,
-                        ema,
-                        cfg.keep_last,
-                    )
-                accelerator.wait_for_everyone()
-    finally:
-        bar.close()
-        if logger:
-            logger.close()
-    control = None
-    if main:
-        control = export_control(run_dir, accelerator.unwrap_model(ddp_model), normalizer, ema)
+
+def _stop_if_not_finite(run: _Run, losses: Any) -> None:
+    """Raise NonFiniteLossError on every process when any process has a NaN/inf loss (before the update)."""
+    bad = _first_nonfinite(losses)
+    flag = torch.tensor([0.0 if bad else 1.0], device=run.accelerator.device)
+    if run.accelerator.reduce(flag, reduction="min").item() < 1.0:
+        last = run.last_checkpoint
+        where = f"the last good checkpoint is {last}" if last else "no checkpoint was written yet"
+        what = f"{bad[0]} loss is {bad[1]}" if bad else "a loss on another process is not finite"
+        raise NonFiniteLossError(f"{what} at step {run.state.step}; stopped before the update ({where})")
+
+
+def _log(run: _Run, window: list[dict[str, float]], clock: dict[str, float], bar: Any, logger: Any) -> None:
+    """Mean losses of the steps since the last log, samples/s, lr: to the progress bar and the metrics files."""
+    now, state = time.perf_counter(), run.state
+    rate = (state.samples_seen - clock["samples"]) / max(now - clock["logged"], 1e-9)
+    mean = {k: sum(w[k] for w in window) / len(window) for k in window[0]}
+    bar.set_postfix(g2r=f"{mean['g2r']:.3f}", r2g=f"{mean['r2g']:.3f}", act=f"{mean['action']:.3f}", sps=f"{rate:.1f}")
+    if logger:
+        logger.log(
+            state.step,
+            {
+                **{f"loss/{k}": v for k, v in mean.items()},
+                "lr": run.scheduler.get_last_lr()[0],
+                "samples_per_s": rate,
+                "epoch": state.epoch,
+                "elapsed_s": now - clock["started"],
+            },
+        )
+    clock["logged"], clock["samples"] = now, state.samples_seen
+
+
+def _save(run: _Run) -> None:
+    """An atomic checkpoint of the main process (every process waits for it)."""
+    accelerator = run.accelerator
     accelerator.wait_for_everyone()
-    return TrainResult(run_dir, state.step, first or {}, sums, time.perf_counter() - started, last_checkpoint, control)
+    if run.main:
+        optimizer = run.optimizer.optimizer if hasattr(run.optimizer, "optimizer") else run.optimizer
+        run.last_checkpoint = save_checkpoint(
+            run.run_dir, accelerator.unwrap_model(run.ddp_model), run.normalizer, optimizer, run.scheduler, run.state,
+            run.ema, run.cfg.keep_last,
+        )  # fmt: skip
+    accelerator.wait_for_everyone()
 
 
 def _open_latent_cache(cfg: TrainConfig, dataset: LeRobotDataset, config: EnfoldConfig, model: Enfold) -> dict:
@@ -365,11 +425,21 @@ def _init_generator_from(model: Enfold, checkpoint: Path) -> None:
     """Start the generator (and the VAE) from an earlier run, e.g. the video-only warm-up."""
     from safetensors.torch import load_file
 
-    path = checkpoint / "model.safetensors"
+    path = checkpoint / WEIGHTS_NAME
     if not path.is_file():
-        raise CheckpointError(f"--init-from {checkpoint}: no model.safetensors there")
+        raise CheckpointError(f"--init-from {checkpoint}: no {WEIGHTS_NAME} there")
+    try:
+        check_checkpoint_format(path)
+    except ValueError as err:
+        raise CheckpointError(f"--init-from: {err}") from err
     weights = {k: v for k, v in load_file(path).items() if k.split(".")[0] in ("generator", "vae")}
-    _, unexpected = model.load_state_dict(weights, strict=False)
-    absent = [k for k in model.state_dict() if k.split(".")[0] in ("generator", "vae") and k not in weights]
+    wanted = [k for k in model.state_dict() if k.split(".")[0] in ("generator", "vae")]
+    # a video-only warm-up has no z projection: R2G trains it from its initialisation, as after a pretrained Cosmos
+    absent = [k for k in wanted if k not in weights and not k.startswith("generator.z_proj.")]
+    unexpected = sorted(set(weights) - set(wanted))
     if absent or unexpected:
-        raise CheckpointError(f"--init-from {checkpoint}: generator/VAE tensors do not match ({absent[:3]} missing)")
+        raise CheckpointError(
+            f"--init-from {checkpoint}: generator/VAE tensors do not match (missing {absent[:3]}, "
+            f"unexpected {unexpected[:3]})"
+        )
+    model.load_state_dict(weights, strict=False)
