@@ -92,14 +92,17 @@ BUDGETS: dict[str, DemoBudget] = {
         max_episode_steps=20,
         imagine_windows=2,
     ),
-    "default": DemoBudget(name="default"),
+    # VAE: 600 image steps of batch 4 reach 19.4 dB in ~2 min (300 of batch 8, the same frames: 16.6 dB); the teacher
+    # is not warmed up (measured +4 points [-5, +13] for ~7 min of pool collection, caching and warm-up).
+    "default": DemoBudget(name="default", vae_image_steps=600, vae_batch_size=4),
     "long": DemoBudget(
         name="long",
-        demos_per_task=20,
-        vae_image_steps=1200,
-        train_steps=12000,
+        demos_per_task=30,
+        vae_image_steps=1600,
+        vae_batch_size=4,
+        train_steps=10000,
         batch_size=16,
-        ema_decay=0.999,  # a ~1000-step average: over 12,000 steps it smooths the last tenth of the cosine schedule
+        ema_decay=0.999,  # a ~1000-step average: over 10,000 steps it smooths the last tenth of the cosine schedule
         episodes_per_task=20,
     ),
 }
