@@ -60,6 +60,7 @@ def _collect(args: argparse.Namespace) -> int:
         seed=args.seed,
         workers=args.workers,
         vcodec=args.vcodec,
+        actions=not args.no_actions,
         **_given(args, "crf", "pix_fmt", "render_scale"),
         **({} if args.scene_fovy is None else {"scene_fovy": args.scene_fovy or None}),
     )
@@ -74,7 +75,7 @@ def _train(args: argparse.Namespace) -> int:
     from .train.trainer import TrainConfig, train
 
     fields = {f for f in TrainConfig.__dataclass_fields__}
-    given = {k: v for k, v in vars(args).items() if k in fields and v is not None}
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in vars(args).items() if k in fields and v is not None}
     config = TrainConfig(**given, overrides=tuple(args.set or ()))
     result = train(config)
     if result.control is not None:  # the main process reports
@@ -161,7 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--benchmark", default="metaworld-mt10", choices=["metaworld-mt10"])
     collect.add_argument("--output", required=True, help="the dataset directory to create")
     collect.add_argument("--demos-per-task", type=int, default=10)
-    collect.add_argument("--tasks", nargs="+", help="a subset of the MT10 tasks (default: all ten)")
+    collect.add_argument(
+        "--tasks", nargs="+", help="MetaWorld v3 tasks (default: the ten of MT10; any of the 50 with a scripted expert)"
+    )
     collect.add_argument("--views", nargs="+", default=["scene", "gripper"], choices=["scene", "gripper"])
     collect.add_argument("--resolution", nargs=2, type=int, default=[64, 64], metavar=("HEIGHT", "WIDTH"))
     collect.add_argument("--max-steps", type=int, default=300, help="episode step limit")
@@ -174,6 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--scene-fovy", type=float, help="scene camera's vertical field of view (default 40 degrees; 0: MetaWorld's 60)"
     )
     collect.add_argument("--render-scale", type=int, help="render k times larger and box-filter down (default 1)")
+    collect.add_argument(
+        "--no-actions", action="store_true", help="write video without the action feature (a pool for --video-dataset)"
+    )
     collect.set_defaults(func=_collect)
 
     train = sub.add_parser("train", help="train Enfold on a LeRobot dataset (accelerate launch / torchrun for many)")
@@ -205,6 +211,23 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--latent-cache", help="a latent cache directory (enfold cache)")
     train.add_argument("--text-cache", help="a directory for instruction embeddings")
     train.add_argument("--frame-cache", help="a directory for decoded frames at the training resolution")
+    train.add_argument(
+        "--video-dataset",
+        dest="video_datasets",
+        nargs="+",
+        action="extend",
+        metavar="DIR",
+        help="action-free video (LeRobot datasets; actions, if any, unread) mixed into each batch: G2R and R2G only",
+    )
+    train.add_argument(
+        "--video-latent-cache",
+        dest="video_latent_caches",
+        nargs="+",
+        action="extend",
+        metavar="DIR",
+        help="each video dataset's latent cache, in the same order (needed with --latent-cache)",
+    )
+    train.add_argument("--video-ratio", type=float, help="share of each batch from --video-dataset (default 0.5)")
     train.add_argument("--distributed", choices=["ddp", "fsdp"])
     train.add_argument("--resume", action="store_true", default=None)
     train.add_argument("--stop-after", type=int, help="end this invocation after N steps (continue with --resume)")
@@ -248,7 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="the whole method on the embedded MetaWorld MT10 benchmark, on a CPU")
     demo.add_argument("--output", default="runs/demo", help="the demo directory (finished stages are reused)")
     demo.add_argument(
-        "--budget", default="default", help="smoke, default (~20 min on 2 cores), long (~2 h), or a factor of default"
+        "--budget", default="default", help="smoke, default (~25 min on 2 cores), long (~2 h), or a factor of default"
     )
     demo.add_argument("--seed", type=int, default=0)
     demo.set_defaults(func=_demo)

@@ -18,7 +18,7 @@ output, so that re-running the demo reuses every finished stage (and resumes an 
 Stages 2 and 5 run where the budget asks for them (``pool_demos_per_task``, ``warmup_steps_generator``).
 
 The budget (``DemoBudget``) sets the number of demonstrations, training steps and evaluation episodes; ``default`` is
-sized for about 20 minutes on 2 CPU cores, ``long`` for about 2 hours, ``smoke`` for tests.
+sized for about 25 minutes on 2 CPU cores (measured: README), ``long`` for about 2 hours, ``smoke`` for tests.
 """
 
 from __future__ import annotations

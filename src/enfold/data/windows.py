@@ -4,6 +4,10 @@ One window at frame t of an episode: the current frame of every view, the instru
 chunk a[t : t + H] (indices past the episode end repeat its last action and are flagged in `action_is_pad`), and the
 generator's clip [t, t + s, ..., t + F*s] (F = future frames / stride; past the end the last frame repeats). Over a
 latent cache a window holds the clip's VAE latents instead and decodes only frame t.
+
+A dataset read as action-free video (`labelled=False`: LeRobot datasets without an action feature, or labelled ones
+used as video only) gives windows whose action chunk is all padding and flagged unlabelled: they train G2R and R2G,
+and the action loss does not see them. `MixedOrder` draws every batch from both kinds at a fixed ratio.
 """
 
 from __future__ import annotations
@@ -42,10 +46,13 @@ def window_indices(t: int, episode_length: int, action_horizon: int, future_fram
     return WindowIndices(np.minimum(steps, last), steps > last, np.minimum(clip, last))
 
 
-def check_dataset_fits(dataset: LeRobotDataset, config: EnfoldConfig) -> None:
-    """Clear errors for a dataset that lacks what the preset reads, or has other dimensions."""
+def check_dataset_fits(dataset: LeRobotDataset, config: EnfoldConfig, labelled: bool = True) -> None:
+    """Clear errors for a dataset that lacks what the preset reads, or has other dimensions (an unlabelled one, read
+    as video only, needs the cameras alone)."""
     data = config.data
     needed = {data.state_key: config.action_head.state_dim, data.action_key: config.action_head.action_dim}
+    if not labelled:
+        needed = {}
     for view in config.view_names:
         needed[data.image_key(view)] = None
     missing = [k for k in needed if k not in dataset.features]
@@ -144,10 +151,10 @@ class EnfoldWindows(torch.utils.data.Dataset):
         normalizer: Normalizer | None = None,
         frame_cache: FrameCache | None = None,
         latent_cache: LatentSource | None = None,
+        labelled: bool = True,
     ) -> None:
-        check_dataset_fits(dataset, config)
-        self.dataset, self.config = dataset, config
-        self.normalizer = normalizer or normalizer_from_dataset(dataset, config)
+        check_dataset_fits(dataset, config, labelled)
+        self.dataset, self.config, self.labelled = dataset, config, labelled
         self.frame_cache = frame_cache
         self.latent_cache = latent_cache  # given: samples carry the VAE latents of their clip, never the clip itself
         cached = getattr(latent_cache, "num_windows", None)
@@ -155,8 +162,14 @@ class EnfoldWindows(torch.utils.data.Dataset):
             raise DatasetError(
                 f"{dataset.root}: the latent cache holds {cached} windows, the dataset {dataset.num_frames}"
             )
-        self.state = self.normalizer.normalize(config.data.state_key, dataset.columns[config.data.state_key])
-        self.actions = self.normalizer.normalize(config.data.action_key, dataset.columns[config.data.action_key])
+        if labelled:
+            self.normalizer = normalizer or normalizer_from_dataset(dataset, config)
+            self.state = self.normalizer.normalize(config.data.state_key, dataset.columns[config.data.state_key])
+            self.actions = self.normalizer.normalize(config.data.action_key, dataset.columns[config.data.action_key])
+        else:  # video only: the action head's inputs are placeholders that the masked action loss never reads
+            heads, self.normalizer = config.action_head, None
+            self.state = np.zeros((dataset.num_frames, heads.state_dim), np.float32)
+            self.actions = np.zeros((dataset.num_frames, heads.action_dim), np.float32)
 
     def __len__(self) -> int:
         return self.dataset.num_frames
@@ -190,7 +203,8 @@ class EnfoldWindows(torch.utils.data.Dataset):
             **clip_input,
             "state": torch.from_numpy(self.state[index]),
             "actions": torch.from_numpy(self.actions[episode.start + idx.actions]),
-            "action_is_pad": torch.from_numpy(idx.action_is_pad),
+            "action_is_pad": torch.from_numpy(idx.action_is_pad | (not self.labelled)),
+            "action_labelled": self.labelled,
             "instruction": ds.task_of_frame(index),
             "index": index,
         }
@@ -216,6 +230,7 @@ def collate_windows(samples: Sequence[dict]) -> EnfoldBatch:
         state=torch.stack([s["state"] for s in samples]),
         actions=torch.stack([s["actions"] for s in samples]),
         action_is_pad=torch.stack([s["action_is_pad"] for s in samples]),
+        action_labelled=torch.tensor([s.get("action_labelled", True) for s in samples]),
         instruction=[s["instruction"] for s in samples],
     )
 
@@ -241,19 +256,59 @@ class ForkSafeDataLoader(torch.utils.data.DataLoader):
             gc.unfreeze()
 
 
+class MixedOrder(torch.utils.data.Sampler[list[int]]):
+    """Batches of a labelled dataset's windows (indices [0, labelled)) mixed with action-free video windows (indices
+    [labelled, labelled + video)): each batch holds `labelled_per_batch` windows of this rank's share of the
+    labelled epoch (`EpochOrder`, which sets the epoch's length) and `video_per_batch` video windows drawn uniformly
+    by a generator seeded by (seed, epoch, batch, rank), so a resumed run draws what an uninterrupted one would."""
+
+    def __init__(
+        self,
+        labelled_order: torch.utils.data.Sampler[int],
+        labelled: int,
+        video: int,
+        labelled_per_batch: int,
+        video_per_batch: int,
+        seed: int,
+        epoch: int,
+        rank: int,
+        skip_batches: int,
+    ) -> None:
+        self.order, self.labelled, self.video = labelled_order, labelled, video
+        self.per_batch, self.video_per_batch = labelled_per_batch, video_per_batch
+        self.seed, self.epoch, self.rank, self.skip = seed, epoch, rank, skip_batches
+
+    def __iter__(self):
+        order = list(self.order)
+        for b in range(len(self)):
+            draw = torch.Generator().manual_seed(
+                ((self.seed * 7919 + self.epoch) * 1_000_003 + self.skip + b) * 64 + self.rank
+            )
+            video = self.labelled + torch.randint(self.video, (self.video_per_batch,), generator=draw)
+            yield order[b * self.per_batch : (b + 1) * self.per_batch] + video.tolist()
+
+    def __len__(self) -> int:
+        return len(self.order) // self.per_batch
+
+
 def windows_loader(
-    windows: EnfoldWindows,
+    windows: torch.utils.data.Dataset,
     batch_size: int,
     sampler: torch.utils.data.Sampler | None = None,
     shuffle: bool = False,
     num_workers: int = 0,
     drop_last: bool = False,
     generator: torch.Generator | None = None,
+    batch_sampler: torch.utils.data.Sampler[list[int]] | None = None,
 ) -> torch.utils.data.DataLoader:
-    """A DataLoader of EnfoldBatch. With workers, tensors cross processes by shared-memory file name: the default
-    file-descriptor passing can hang a forked worker's reply (seen here under load), the file-system strategy can't."""
+    """A DataLoader of EnfoldBatch (`batch_sampler` given: its batches, batch_size ignored). With workers, tensors
+    cross processes by shared-memory file name: the default file-descriptor passing can hang a forked worker's reply
+    (seen here under load), the file-system strategy can't."""
     if num_workers > 0:
         torch.multiprocessing.set_sharing_strategy("file_system")
+    if batch_sampler is not None:
+        return ForkSafeDataLoader(windows, batch_sampler=batch_sampler, num_workers=num_workers,
+                                  collate_fn=collate_windows, persistent_workers=False)  # fmt: skip
     return ForkSafeDataLoader(
         windows,
         batch_size=batch_size,

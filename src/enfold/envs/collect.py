@@ -62,11 +62,13 @@ def collect_metaworld(
     pix_fmt: str = LOSSLESS_PIX_FMT,
     scene_fovy: float | None = DEFAULT_SCENE_FOVY,
     render_scale: int = 1,
+    actions: bool = True,
 ) -> CollectionReport:
     """``crf``/``pix_fmt`` default to lossless H.264: evaluation feeds the policy raw renders, so training frames
     that keep the 1-3 pixel targets are the same images (LeRobot's crf 30 4:2:0 loses them at 64x64); the files stay
     small (~0.1 MB per demonstration). ``scene_fovy`` and ``render_scale`` go to `MetaWorldConfig` and are recorded
-    in meta/enfold_collection.json, from which training copies them to the control export for evaluation."""
+    in meta/enfold_collection.json, from which training copies them to the control export for evaluation.
+    ``actions=False`` leaves the action feature out: a pool of action-free video (`enfold train --video-dataset`)."""
     tasks = list(tasks or MT10_TASKS)
     unknown = [t for t in tasks if t not in ALL_TASKS]
     if unknown:
@@ -91,6 +93,8 @@ def collect_metaworld(
         "observation.state": {"dtype": "float32", "shape": [4], "names": ["hand_x", "hand_y", "hand_z", "gripper"]},
         "action": {"dtype": "float32", "shape": [4], "names": ["dx", "dy", "dz", "gripper"]},
     }
+    if not actions:
+        del features["action"]
     report = CollectionReport(output=str(output))
     start = time.perf_counter()
     writer: LeRobotWriter | None = None
@@ -115,7 +119,9 @@ def collect_metaworld(
                     )
                 for episode, _ in kept:
                     frames = {f"observation.images.{v}": episode.views[v] for v in views}
-                    frames.update({"observation.state": episode.state, "action": episode.action})
+                    frames["observation.state"] = episode.state
+                    if actions:
+                        frames["action"] = episode.action
                     index = writer.add_episode(frames, episode.instruction)
                     episodes_meta.append(
                         {
@@ -143,6 +149,7 @@ def collect_metaworld(
         "max_episode_steps": max_episode_steps,
         "env_config": asdict(env_config),  # what evaluation must render to show the policy the same images
         "video": {"vcodec": vcodec, "crf": crf, "pix_fmt": pix_fmt},
+        "actions": actions,
         "episodes": episodes_meta,
         **asdict(report),
     }

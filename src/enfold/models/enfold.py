@@ -71,6 +71,7 @@ class EnfoldBatch:
     instruction: list[str] | None = None
     text: TextFeatures | None = None  # precomputed instruction features (skips the text encoder)
     action_is_pad: torch.Tensor | None = None  # (B, horizon) True past the episode end
+    action_labelled: torch.Tensor | None = None  # (B,) False: a window of action-free video (no action loss)
     video: Mapping[str, torch.Tensor] | None = None
     video_latents: torch.Tensor | None = None
 
@@ -84,6 +85,15 @@ class Losses:
 
     def as_floats(self) -> dict[str, float]:
         return {f.name: float(getattr(self, f.name).detach()) for f in dataclasses.fields(self)}
+
+
+def _action_mask(batch: EnfoldBatch, device: torch.device) -> torch.Tensor | None:
+    """(B, horizon) True where the action loss must not look: past the episode end, and all of an unlabelled window."""
+    is_pad = batch.action_is_pad.to(device).bool() if batch.action_is_pad is not None else None
+    if batch.action_labelled is None:
+        return is_pad
+    unlabelled = ~batch.action_labelled.to(device).bool()[:, None].expand(-1, batch.actions.shape[1])
+    return unlabelled if is_pad is None else is_pad | unlabelled
 
 
 def compose_canvas(views: Mapping[str, torch.Tensor], layout: tuple[ViewLayout, ...]) -> torch.Tensor:
@@ -284,8 +294,7 @@ class Enfold(nn.Module):
         action_velocity = self.action_head.velocity(
             add_noise(actions, action_noise, action_sigmas), action_sigmas, context
         )
-        is_pad = batch.action_is_pad.to(device) if batch.action_is_pad is not None else None
-        loss_action = action_loss(action_velocity, velocity_target(actions, action_noise), is_pad)
+        loss_action = action_loss(action_velocity, velocity_target(actions, action_noise), _action_mask(batch, device))
 
         total = cfg.loss.lambda_g2r * loss_g2r + cfg.loss.lambda_r2g * loss_r2g + cfg.loss.lambda_task * loss_action
         return Losses(total=total, g2r=loss_g2r, r2g=loss_r2g, action=loss_action)
@@ -315,6 +324,17 @@ class Enfold(nn.Module):
                 f"actions have shape {tuple(batch.actions.shape)}; expected "
                 f"({batch_size}, {cfg.temporal.action_horizon}, {cfg.action_head.action_dim})"
             )
+        if batch.action_labelled is not None:
+            if tuple(batch.action_labelled.shape) != (batch_size,):
+                raise ValueError(
+                    f"action_labelled has shape {tuple(batch.action_labelled.shape)}; expected ({batch_size},)"
+                )
+            unlabelled = int((~batch.action_labelled.bool()).sum())
+            if unlabelled and cfg.loss.variant == "action-only":
+                raise ValueError(
+                    f"variant 'action-only' trains the encoder from actions alone; {unlabelled} of the batch's "
+                    f"{batch_size} windows are action-free video"
+                )
 
     def _future_clip(self, batch: EnfoldBatch) -> torch.Tensor:
         """(B, 3, 1 + F, H, W) canvas clip in [0, 1] from the per-view video of the batch."""

@@ -305,7 +305,7 @@ def build_latent_cache(
         raise ValueError(f"dtype must be one of {sorted(_DTYPES)}, got {dtype!r}")
     if batch_size < 1 or shard_size < 1:
         raise ValueError(f"batch_size and shard_size must be positive, got {batch_size} and {shard_size}")
-    check_dataset_fits(dataset, config)
+    check_dataset_fits(dataset, config, labelled=False)  # the clips need the cameras only (action-free video too)
     output = Path(output)
     root = dataset.root.resolve()
     if output.resolve() == root or root in output.resolve().parents:

@@ -24,7 +24,14 @@ import torch
 from ..data.augment import random_shift
 from ..data.lerobot import DatasetError, LeRobotDataset
 from ..data.stats import Normalizer
-from ..data.windows import EnfoldWindows, FrameCache, check_dataset_fits, normalizer_from_dataset, windows_loader
+from ..data.windows import (
+    EnfoldWindows,
+    FrameCache,
+    MixedOrder,
+    check_dataset_fits,
+    normalizer_from_dataset,
+    windows_loader,
+)
 from ..models.config import EnfoldConfig, apply_overrides, get_preset
 from ..models.enfold import CONTROL, WEIGHTS_NAME, Enfold, EnfoldBatch, check_checkpoint_format
 from .checkpoint import (
@@ -73,6 +80,9 @@ class TrainConfig:
     latent_cache: str | None = None
     text_cache: str | None = None
     frame_cache: str | None = None
+    video_datasets: tuple[str, ...] = ()  # action-free video (G2R and R2G only), mixed into every batch
+    video_latent_caches: tuple[str, ...] = ()  # one per video dataset (`enfold cache`), when latent_cache is given
+    video_ratio: float = 0.5  # the share of each batch drawn from video_datasets
     distributed: str = "ddp"  # or "fsdp" (paper presets: shards encoder, generator and head blocks)
     resume: bool = False
     stop_after: int | None = None  # end this invocation after that many steps (time-limited jobs); --resume goes on
@@ -180,6 +190,8 @@ class _Run:
     dataset: LeRobotDataset
     normalizer: Normalizer
     windows: EnfoldWindows
+    video_windows: list[EnfoldWindows]  # action-free video, `video_per_batch` windows of each batch
+    video_per_batch: int
     model: Enfold  # the unwrapped model (EMA, checkpoints, export)
     ddp_model: Any  # what accelerate prepared (DDP/FSDP wrapper, or the model itself)
     parameters: list[torch.nn.Parameter]
@@ -308,7 +320,8 @@ def _prepare(cfg: TrainConfig) -> _Run:
     frame_cache = FrameCache(dataset, config, cfg.frame_cache) if cfg.frame_cache else None
     latent_cache = _open_latent_cache(cfg, dataset, config, model)
     windows = EnfoldWindows(dataset, config, normalizer, frame_cache=frame_cache, **latent_cache)
-    if EpochOrder.batches_per_epoch(len(windows), world, per_rank) == 0:
+    video_windows, video_per_batch = _video_windows(cfg, config, dataset, model, per_rank)
+    if EpochOrder.batches_per_epoch(len(windows), world, per_rank - video_per_batch) == 0:
         raise DatasetError(f"{cfg.dataset}: {len(windows)} windows cannot fill one batch of {global_batch}")
     if cfg.stage == "generator-warmup":  # the generator alone trains; nothing else runs (DDP sees no idle weights)
         for name, module in model.named_children():
@@ -349,20 +362,29 @@ def _prepare(cfg: TrainConfig) -> _Run:
             json.dumps({"train": dataclasses.asdict(cfg), "model": config.to_dict()}, indent=2) + "\n"
         )
     return _Run(
-        cfg, config, accelerator, run_dir, dataset, normalizer, windows, model, ddp_model, parameters, optimizer,
-        scheduler, ema, state, total_steps, global_batch, per_rank, checkpoints[-1] if checkpoints else None,
+        cfg, config, accelerator, run_dir, dataset, normalizer, windows, video_windows, video_per_batch, model,
+        ddp_model, parameters, optimizer, scheduler, ema, state, total_steps, global_batch, per_rank,
+        checkpoints[-1] if checkpoints else None,
     )  # fmt: skip
 
 
 def _batches(run: _Run) -> Iterator[EnfoldBatch]:
-    """Batches from the saved data position on, epoch after epoch."""
+    """Batches from the saved data position on, epoch after epoch (an epoch: every labelled window once)."""
     cfg, state, accelerator = run.cfg, run.state, run.accelerator
     rank, world = accelerator.process_index, accelerator.num_processes
+    labelled_per_batch = run.per_rank - run.video_per_batch
+    data = torch.utils.data.ConcatDataset([run.windows, *run.video_windows])
     while True:
-        sampler = EpochOrder(len(run.windows), cfg.seed, state.epoch, rank, world, run.per_rank, state.batches_in_epoch)
-        yield from windows_loader(
-            run.windows, run.per_rank, sampler=sampler, num_workers=cfg.num_workers, drop_last=True
-        )
+        skip = state.batches_in_epoch
+        order = EpochOrder(len(run.windows), cfg.seed, state.epoch, rank, world, labelled_per_batch, skip)
+        if run.video_windows:
+            video = len(data) - len(run.windows)
+            batches = MixedOrder(order, len(run.windows), video, labelled_per_batch, run.video_per_batch, cfg.seed,
+                                 state.epoch, rank, skip)  # fmt: skip
+            yield from windows_loader(data, run.per_rank, batch_sampler=batches, num_workers=cfg.num_workers)
+        else:
+            yield from windows_loader(run.windows, run.per_rank, sampler=order, num_workers=cfg.num_workers,
+                                      drop_last=True)  # fmt: skip
         state.epoch, state.batches_in_epoch = state.epoch + 1, 0
 
 
@@ -410,15 +432,62 @@ def _save(run: _Run) -> None:
     accelerator.wait_for_everyone()
 
 
-def _open_latent_cache(cfg: TrainConfig, dataset: LeRobotDataset, config: EnfoldConfig, model: Enfold) -> dict:
+def _open_latent_cache(
+    cfg: TrainConfig, dataset: LeRobotDataset, config: EnfoldConfig, model: Enfold, path: str | None = None
+) -> dict:
     """The precomputed latents, refused if the dataset, the clip geometry or the VAE changed since."""
-    if not cfg.latent_cache:
+    path = path or cfg.latent_cache
+    if not path:
         return {}
     if not config.uses_generator:
         raise ValueError(f"variant {config.loss.variant!r} trains from pixels; --latent-cache does not apply")
     from .caches import LatentCache, vae_identity
 
-    return {"latent_cache": LatentCache(cfg.latent_cache, dataset, config, vae_identity(model.vae))}
+    return {"latent_cache": LatentCache(path, dataset, config, vae_identity(model.vae))}
+
+
+def _video_windows(
+    cfg: TrainConfig, config: EnfoldConfig, dataset: LeRobotDataset, model: Enfold, per_rank: int
+) -> tuple[list[EnfoldWindows], int]:
+    """The action-free video datasets' windows and how many of each rank's batch they fill (checked first)."""
+    if not cfg.video_datasets:
+        if cfg.video_latent_caches:
+            raise ValueError("--video-latent-cache is given without --video-dataset")
+        return [], 0
+    if config.loss.variant == "action-only":
+        raise ValueError(
+            "--video-dataset: variant 'action-only' trains the encoder from actions alone, so action-free video has "
+            "nothing to train; drop --video-dataset, or train a variant with G2R (e.g. multi-level)"
+        )
+    if not 0.0 < cfg.video_ratio < 1.0:
+        raise ValueError(f"--video-ratio must be in (0, 1), got {cfg.video_ratio}")
+    video_per_batch = round(cfg.video_ratio * per_rank)
+    if not 0 < video_per_batch < per_rank:
+        raise ValueError(
+            f"--video-ratio {cfg.video_ratio} of a per-process batch of {per_rank} leaves {video_per_batch} video "
+            "windows: both kinds need at least one (raise the batch size or change the ratio)"
+        )
+    if cfg.latent_cache and len(cfg.video_latent_caches) != len(cfg.video_datasets):
+        raise ValueError(
+            f"with --latent-cache every video dataset needs its own cache: {len(cfg.video_datasets)} "
+            f"--video-dataset, {len(cfg.video_latent_caches)} --video-latent-cache (enfold cache --dataset DIR)"
+        )
+    if cfg.video_latent_caches and not cfg.latent_cache:
+        raise ValueError("--video-latent-cache needs --latent-cache for the labelled dataset too")
+    windows = []
+    for i, root in enumerate(cfg.video_datasets):
+        video = LeRobotDataset(root)
+        check_dataset_fits(video, config, labelled=False)
+        if video.info.get("fps") != dataset.info.get("fps"):
+            raise DatasetError(
+                f"{root}: {video.info.get('fps')} fps, the labelled dataset {cfg.dataset} {dataset.info.get('fps')}: "
+                "the future clip's stride counts frames, so both must have the same rate"
+            )
+        frame_cache = FrameCache(video, config, cfg.frame_cache) if cfg.frame_cache else None
+        caches = cfg.video_latent_caches[i] if cfg.video_latent_caches else None
+        latent_cache = _open_latent_cache(cfg, video, config, model, caches) if caches else {}
+        windows.append(EnfoldWindows(video, config, frame_cache=frame_cache, labelled=False, **latent_cache))
+    return windows, video_per_batch
 
 
 def _init_generator_from(model: Enfold, checkpoint: Path) -> None:
