@@ -118,6 +118,13 @@ def _train_vae(args: argparse.Namespace) -> int:
     return 0
 
 
+def _study(args: argparse.Namespace) -> int:
+    from .study import run_study, study_plan
+
+    run_study(args.output, study_plan(args.study, args.budget, args.seeds))
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
@@ -275,6 +282,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--seed", type=int, default=0)
     demo.set_defaults(func=_demo)
+
+    study = sub.add_parser(
+        "study", help="the paper's supervision ablation (or the scarce-label study), seeds and intervals"
+    )
+    study.add_argument("--study", default="ablation", choices=["ablation", "scarce-labels"])
+    study.add_argument("--output", default="runs/study", help="the study directory (finished stages are reused)")
+    study.add_argument("--budget", default="default", help="smoke, default, long, or a factor of default (as the demo)")
+    study.add_argument("--seeds", type=int, help="training seeds per run (default 3; smoke 2)")
+    study.set_defaults(func=_study)
 
     # the commands of the evaluation, serving and benchmark parts register their own flags
     from .bench import latency

@@ -143,7 +143,7 @@ def train_vae(
         raise FileExistsError(f"{output} already exists; choose another output or remove it")
 
     ds = LeRobotDataset(dataset)
-    windows = EnfoldWindows(ds, config)
+    windows = EnfoldWindows(ds, config, labelled=False)  # frames only: action-free video trains the VAE too
     train_rows, eval_rows, eval_split = _split_rows(ds, seed)
     rng = np.random.default_rng(seed)
     eval_rows = np.sort(rng.choice(eval_rows, size=min(eval_clips, len(eval_rows)), replace=False))

@@ -1,0 +1,409 @@
+"""`enfold study`: the paper's supervision ablation on the embedded MetaWorld MT10 benchmark, with training seeds and
+paired intervals; and the scarce-label study (few labelled demonstrations, many action-free videos).
+
+`ablation`: multi-level (Enfold), single-level, future-pixels and action-only trained on the same data with N
+training seeds each and evaluated closed loop on the same episodes; video-only against Enfold's R2G on imagined-frame
+PSNR over a fixed set of held-out clips. `scarce-labels`: Enfold trained with the action-free videos mixed in
+(`--video-dataset`), Enfold on the labelled demonstrations alone, and action-only on them, the same way.
+
+Shared stages (data, held-out clips, video pool, VAE, caches) run once; every training run, evaluation and PSNR
+measurement is its own stage under the output, so a re-run reuses what finished and resumes an interrupted training
+run. report.md holds the table next to the paper's numbers, paired differences against action-only with 95%
+bootstrap intervals (over training seeds and episodes), the orderings as measured, per-task success and plots.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .demo import BUDGETS, DemoBudget, _cache, _finished, _StageLog, _train_config, _train_vae, resolve_budget
+
+KINDS = ("ablation", "scarce-labels")
+POLICY_VARIANTS = ("multi-level", "single-level", "future-pixels", "action-only")  # closed-loop success
+# LIBERO average success (the paper's supervision ablation) and R2G imagined-frame PSNR (dB)
+PAPER_SUCCESS = {"multi-level": 97.8, "single-level": 96.3, "future-pixels": 96.0, "action-only": 94.9}
+PAPER_PSNR = {"multi-level": 27.27, "video-only": 25.92}
+ORDERINGS = (
+    ("multi-level", "single-level"),
+    ("single-level", "future-pixels"),
+    ("future-pixels", "action-only"),
+    ("multi-level", "action-only"),
+)
+HELDOUT_SEED_OFFSET = 8_000  # held-out PSNR clips: past the demonstrations' and the demo pool's seeds of each task
+VIDEO_SEED_OFFSET = 5_000  # the scarce-label study's action-free videos (as the demo's pool)
+BOOTSTRAP_RESAMPLES = 2000
+
+
+@dataclass(frozen=True)
+class StudyPlan:
+    """What a study runs: the demo's budget for data, VAE, training and evaluation, and the study's own sizes."""
+
+    kind: str
+    budget: DemoBudget
+    seeds: int = 3
+    psnr_clips_per_task: int = 2  # held-out windows per task for the PSNR of imagined futures
+    labelled_per_task: int | None = None  # scarce-labels: labelled demonstrations per task (else the budget's)
+    video_per_task: int = 30  # scarce-labels: action-free videos per task
+    video_ratio: float = 0.5  # scarce-labels: the share of each batch from the videos
+
+    def runs(self) -> dict[str, tuple[str, bool]]:
+        """Run name -> (variant, whether the action-free videos are mixed in)."""
+        if self.kind == "ablation":
+            return {**{v: (v, False) for v in POLICY_VARIANTS}, "video-only": ("video-only", False)}
+        return {
+            "enfold+video": ("multi-level", True),
+            "enfold": ("multi-level", False),
+            "action-only": ("action-only", False),
+        }
+
+    def evaluated(self) -> tuple[str, ...]:
+        return tuple(name for name, (variant, _) in self.runs().items() if variant != "video-only")
+
+
+def study_plan(
+    kind: str = "ablation", budget: str | float | DemoBudget = "default", seeds: int | None = None
+) -> StudyPlan:
+    """The plan of `enfold study --study KIND --budget B [--seeds N]` (smoke: 2 seeds, minutes, for tests)."""
+    if kind not in KINDS:
+        raise ValueError(f"study must be one of {KINDS}, got {kind!r}")
+    plan = resolve_budget(budget)
+    smoke = plan.name == "smoke"
+    if smoke:  # a study trains and evaluates many runs: one task keeps the smoke study to a minute or two
+        plan = dataclasses.replace(plan, tasks=plan.tasks[:1])
+    if seeds is None:
+        seeds = 2 if smoke else 3
+    if seeds < 1:
+        raise ValueError(f"seeds must be at least 1, got {seeds}")
+    if kind == "ablation":
+        return StudyPlan(kind, plan, seeds, psnr_clips_per_task=1 if smoke else 2)
+    return StudyPlan(kind, plan, seeds, labelled_per_task=1 if smoke else 3, video_per_task=2 if smoke else 30)
+
+
+def run_study(
+    output: str | Path,
+    plan: StudyPlan,
+    progress: bool = True,
+    say: Callable[[str], None] = print,
+) -> Path:
+    """Run (or finish) every stage of the study under `output`; returns the path of report.md."""
+    from .envs.collect import collect_metaworld
+
+    output = Path(output)
+    output.mkdir(parents=True, exist_ok=True)
+    settings = output / "study.json"
+    wanted = json.loads(json.dumps(dataclasses.asdict(plan)))
+    if settings.is_file() and json.loads(settings.read_text()) != wanted:
+        raise ValueError(f"{output} holds a study with other settings ({settings}); use another --output or remove it")
+    settings.write_text(json.dumps(wanted, indent=2) + "\n")
+    log = _StageLog(output / "stages.json")
+    budget = plan.budget
+    say(f"enfold study {plan.kind}: budget {budget.name!r}, {plan.seeds} training seeds -> {output}")
+
+    def collect(directory: Path, demos: int, offset: int, actions: bool = True) -> Callable[[], Any]:
+        return lambda: collect_metaworld(
+            directory, demos_per_task=demos, tasks=budget.tasks, seed=offset, workers=budget.workers, actions=actions
+        )
+
+    data, vae = output / "data", output / "vae"
+    labelled = plan.labelled_per_task or budget.demos_per_task
+    log.run("collect", data.is_dir, collect(data, labelled, 0), say)
+    if plan.kind == "ablation":
+        log.run("heldout", (output / "heldout").is_dir, collect(output / "heldout", 1, HELDOUT_SEED_OFFSET), say)
+    else:
+        pool = output / "pool"
+        log.run("pool", pool.is_dir, collect(pool, plan.video_per_task, VIDEO_SEED_OFFSET, actions=False), say)
+    # the frozen tokenizer learns from every frame there is (the videos' too: they need no labels)
+    vae_data = data if plan.kind == "ablation" else output / "pool"
+    log.run("vae", vae.is_dir, lambda: _train_vae(vae_data, vae, budget, 0, progress), say)
+    for dataset in ("data", "pool") if plan.kind == "scarce-labels" else ("data",):
+        cache = output / ("cache" if dataset == "data" else f"{dataset}-cache")
+        log.run(
+            f"cache {dataset}",
+            (cache / "latents" / "manifest.json").is_file,
+            lambda d=output / dataset, c=cache: _cache(d, vae, c),
+            say,
+        )
+    for seed in range(plan.seeds):
+        for name, (variant, with_video) in plan.runs().items():
+            run_dir = output / "runs" / f"{name}-seed{seed}"
+            log.run(
+                f"train {name} seed {seed}",
+                lambda r=run_dir: _finished(r, budget.train_steps),
+                lambda r=run_dir, v=variant, w=with_video, s=seed: _train(output, r, v, w, plan, s),
+                say,
+            )
+    for seed in range(plan.seeds):
+        for name in plan.evaluated():
+            run_dir = output / "runs" / f"{name}-seed{seed}"
+            result = output / "eval" / f"{name}-seed{seed}" / "results.json"
+            log.run(
+                f"eval {name} seed {seed}", result.is_file, lambda r=run_dir: _evaluate(output, r, plan, progress), say
+            )
+    if plan.kind == "ablation":
+        for seed in range(plan.seeds):
+            for name in PAPER_PSNR:
+                out = output / "psnr" / f"{name}-seed{seed}"
+                log.run(
+                    f"psnr {name} seed {seed}",
+                    (out / "imagination.json").is_file,
+                    lambda r=output / "runs" / f"{name}-seed{seed}", o=out: _psnr(output, r, o, plan),
+                    say,
+                )
+    report = output / "report.md"
+    log.run("report", lambda: False, lambda: write_study_report(output), say)
+    say(f"report: {report}")
+    return report
+
+
+def _train(output: Path, run_dir: Path, variant: str, with_video: bool, plan: StudyPlan, seed: int) -> None:
+    from .train.trainer import train
+
+    budget = plan.budget
+    latents = variant not in ("action-only", "future-pixels")  # those two read pixels (the frame cache)
+    video = {}
+    if with_video:
+        video = {"video_datasets": (str(output / "pool"),), "video_ratio": plan.video_ratio}
+        video["video_latent_caches"] = (str(output / "pool-cache" / "latents"),)
+    config = _train_config(
+        output,
+        run_dir,
+        "data",
+        budget.train_steps,
+        budget,
+        seed,
+        variant=variant,
+        ema_decay=budget.ema_decay,
+        latent_cache=str(output / "cache" / "latents") if latents else None,
+        **video,
+    )
+    train(config)
+
+
+def _evaluate(output: Path, run_dir: Path, plan: StudyPlan, progress: bool) -> None:
+    from .eval.closed_loop import evaluate
+
+    budget = plan.budget
+    evaluate(  # the default evaluation seeds: the same episodes for every variant and training seed
+        run_dir / "control",
+        env="metaworld-mt10",
+        tasks=budget.tasks,
+        episodes_per_task=budget.episodes_per_task,
+        replan=budget.replan_steps,
+        max_episode_steps=budget.max_episode_steps,
+        workers=budget.workers,
+        output=output / "eval" / run_dir.name,
+        videos=0,
+        progress=progress,
+    )
+
+
+def psnr_rows(output: Path, plan: StudyPlan) -> list[int]:
+    """The fixed held-out windows of the PSNR comparison: the same for every variant and seed."""
+    from .analysis.imagination import pick_windows
+    from .data.lerobot import LeRobotDataset
+
+    heldout = LeRobotDataset(output / "heldout")
+    tasks = len(heldout.tasks)
+    return sorted({row for k in range(plan.psnr_clips_per_task) for row in pick_windows(heldout, tasks, seed=k)})
+
+
+def _psnr(output: Path, run_dir: Path, out: Path, plan: StudyPlan) -> None:
+    from .analysis.imagination import imagine_windows
+    from .data.lerobot import LeRobotDataset
+    from .models.enfold import Enfold
+    from .train.checkpoint import list_checkpoints
+
+    model = Enfold.from_pretrained(list_checkpoints(run_dir)[-1])
+    summary = imagine_windows(model, LeRobotDataset(output / "heldout"), psnr_rows(output, plan), out, seed=0)
+    record = {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(summary).items()}
+    (out / "imagination.json").write_text(json.dumps(record, indent=2) + "\n")
+
+
+# --- statistics ------------------------------------------------------------------------------------------------------
+
+
+def success_matrix(output: Path, name: str, seeds: int) -> tuple[np.ndarray, list[tuple[str, int]]]:
+    """(seeds, episodes) 0/1 success of one run over its training seeds, episodes in (task, episode seed) order."""
+    rows, keys = [], None
+    for seed in range(seeds):
+        results = json.loads((output / "eval" / f"{name}-seed{seed}" / "results.json").read_text())
+        outcome = {(e["task"], int(e["seed"])): float(e["success"]) for e in results["episodes"]}
+        keys = keys or sorted(outcome)
+        if sorted(outcome) != keys:
+            raise ValueError(f"{name} seed {seed} was evaluated on other episodes than seed 0")
+        rows.append([outcome[k] for k in keys])
+    return np.asarray(rows), keys or []
+
+
+def paired_bootstrap(
+    a: np.ndarray, b: np.ndarray | None = None, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0
+) -> tuple[float, float, float]:
+    """Mean of a - b (or of a) over (training seeds, items) with a 95% interval: training seeds and items are
+    resampled with replacement, the same draws for a and b (paired: the same training seed index and episode)."""
+    diff = a if b is None else a - b
+    if diff.ndim != 2 or diff.size == 0:
+        raise ValueError(f"expected a (seeds, items) array, got shape {diff.shape}")
+    rng = np.random.default_rng(seed)
+    seeds, items = diff.shape
+    draws = np.empty(resamples)
+    for i in range(resamples):
+        s = rng.integers(0, seeds, seeds)
+        e = rng.integers(0, items, items)
+        draws[i] = diff[np.ix_(s, e)].mean()
+    low, high = np.percentile(draws, [2.5, 97.5])
+    return float(diff.mean()), float(low), float(high)
+
+
+def verdict(low: float, high: float) -> str:
+    if low > 0:
+        return "holds"
+    if high < 0:
+        return "reversed"
+    return "not resolved (the interval spans 0)"
+
+
+# --- report ----------------------------------------------------------------------------------------------------------
+
+
+def write_study_report(output: str | Path) -> Path:
+    """report.md (and plots/) from what the stages left under `output`."""
+    output = Path(output)
+    settings = json.loads((output / "study.json").read_text())
+    plan = StudyPlan(**{**settings, "budget": DemoBudget(**_tuples(settings["budget"]))})
+    stages = json.loads((output / "stages.json").read_text())
+    names = plan.evaluated()
+    success = {name: success_matrix(output, name, plan.seeds) for name in names}
+    keys = success[names[0]][1]
+    baseline = "action-only"
+    budget = plan.budget
+    labelled = plan.labelled_per_task or budget.demos_per_task
+    lines = [f"# enfold study: {plan.kind}", ""]
+    lines += [
+        f"Budget `{budget.name}`: {labelled} labelled demonstrations per task"
+        + (
+            f", {plan.video_per_task} action-free videos per task (ratio {plan.video_ratio})"
+            if plan.kind != "ablation"
+            else ""
+        )
+        + f", {budget.train_steps} training steps of batch {budget.batch_size} per run, {plan.seeds} training seeds, "
+        f"{budget.episodes_per_task} evaluation episodes per task ({len(keys)} in all), the same episodes for every "
+        "run. Intervals: 95%, bootstrap over training seeds and episodes (paired where a difference is shown).",
+        "",
+        "## Closed-loop success (MetaWorld MT10)",
+        "",
+    ]
+    header = "| run | success | vs action-only (paired) |" + (" paper (LIBERO) |" if plan.kind == "ablation" else "")
+    lines += [header, "|---|---|---|" + ("---|" if plan.kind == "ablation" else "")]
+    summary: dict[str, tuple[float, float, float]] = {}
+    for name in names:
+        mean = paired_bootstrap(success[name][0])
+        summary[name] = mean
+        cell = f"{100 * mean[0]:.1f}% [{100 * mean[1]:.1f}, {100 * mean[2]:.1f}]"
+        diff = "" if name == baseline else _signed(paired_bootstrap(success[name][0], success[baseline][0]))
+        paper = f" {PAPER_SUCCESS[name]} |" if plan.kind == "ablation" else ""
+        lines.append(f"| {name} | {cell} | {diff} |{paper}")
+    lines.append("")
+    if plan.kind == "ablation":
+        lines += [
+            "## The paper's orderings, as measured here",
+            "",
+            "| ordering | difference | verdict |",
+            "|---|---|---|",
+        ]
+        for better, worse in ORDERINGS:
+            d = paired_bootstrap(success[better][0], success[worse][0])
+            lines.append(f"| {better} > {worse} | {_signed(d)} | {verdict(d[1], d[2])} |")
+        lines += ["", *_psnr_section(output, plan), ""]
+    else:
+        ratio = summary["enfold+video"][0] / summary[baseline][0] if summary[baseline][0] > 0 else float("inf")
+        lines += [f"Enfold with the videos / action-only: {ratio:.2f}x (aim: >= 2x).", ""]
+        for better, worse in (("enfold+video", "enfold"), ("enfold+video", "action-only"), ("enfold", "action-only")):
+            d = paired_bootstrap(success[better][0], success[worse][0])
+            lines.append(f"- {better} - {worse}: {_signed(d)}, {verdict(d[1], d[2])}")
+        lines.append("")
+    lines += ["## Per task (mean over training seeds)", "", "| task | " + " | ".join(names) + " |"]
+    lines.append("|---|" + "---|" * len(names))
+    tasks = sorted({task for task, _ in keys}, key=[task for task, _ in keys].index)
+    for task in tasks:
+        cols = [i for i, (t, _) in enumerate(keys) if t == task]
+        cells = [f"{100 * success[n][0][:, cols].mean():.0f}%" for n in names]
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    lines += ["", f"![success per run]({_plot(output, names, summary, success, tasks, keys)})", ""]
+    lines += ["## Stages", "", "| stage | wall time (s) |", "|---|---:|"]
+    lines += [f"| {n} | {e.get('seconds', float('nan')):.0f} |" for n, e in stages.items() if n != "report"]
+    total = sum(e.get("seconds", 0.0) for n, e in stages.items() if n != "report")
+    lines += [f"| **total** | **{total:.0f}** |", ""]
+    report = output / "report.md"
+    report.write_text("\n".join(lines))
+    return report
+
+
+def _psnr_section(output: Path, plan: StudyPlan) -> list[str]:
+    """Enfold's R2G (the generator conditioned on z) against the video-only generator, PSNR of imagined futures."""
+    psnr = {}
+    for name in PAPER_PSNR:
+        runs = [
+            json.loads((output / "psnr" / f"{name}-seed{s}" / "imagination.json").read_text())
+            for s in range(plan.seeds)
+        ]
+        psnr[name] = np.asarray([r["psnr_imagined"] for r in runs])
+    clips = psnr["multi-level"].shape[1]
+    lines = [f"## Imagined futures: R2G with z vs video-only ({clips} held-out clips, PSNR dB)", ""]
+    lines += ["| generator | PSNR | paper (LIBERO) |", "|---|---|---|"]
+    for name in PAPER_PSNR:
+        m, label = paired_bootstrap(psnr[name]), "R2G with z (multi-level)" if name == "multi-level" else name
+        lines.append(f"| {label} | {m[0]:.2f} [{m[1]:.2f}, {m[2]:.2f}] | {PAPER_PSNR[name]} |")
+    d = paired_bootstrap(psnr["multi-level"], psnr["video-only"])
+    lines += ["", f"R2G with z - video-only: {d[0]:+.2f} dB [{d[1]:+.2f}, {d[2]:+.2f}], {verdict(d[1], d[2])}."]
+    return lines
+
+
+def _signed(d: tuple[float, float, float]) -> str:
+    return f"{100 * d[0]:+.1f} [{100 * d[1]:+.1f}, {100 * d[2]:+.1f}] points"
+
+
+def _plot(output: Path, names, summary, success, tasks, keys) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (overall, per_task) = plt.subplots(1, 2, figsize=(13, 4), gridspec_kw={"width_ratios": [1, 3]})
+    means = [100 * summary[n][0] for n in names]
+    errors = [
+        [100 * (summary[n][0] - summary[n][1]) for n in names],
+        [100 * (summary[n][2] - summary[n][0]) for n in names],
+    ]
+    overall.bar(range(len(names)), means, yerr=errors, capsize=4, color=[f"C{i}" for i in range(len(names))])
+    overall.set_xticks(range(len(names)), names, rotation=30, ha="right")
+    overall.set_ylabel("MT10 success (%)")
+    overall.set_title("overall, 95% interval")
+    width = 0.8 / len(names)
+    for i, name in enumerate(names):
+        rates = [100 * success[name][0][:, [j for j, (t, _) in enumerate(keys) if t == task]].mean() for task in tasks]
+        per_task.bar(np.arange(len(tasks)) + i * width, rates, width, label=name, color=f"C{i}")
+    per_task.set_xticks(
+        np.arange(len(tasks)) + 0.4 - width / 2, [t.removesuffix("-v3") for t in tasks], rotation=30, ha="right"
+    )
+    per_task.set_title("per task, mean over training seeds")
+    per_task.legend(fontsize=8)
+    fig.tight_layout()
+    path = output / "plots" / "success.png"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path.relative_to(output))
+
+
+def _tuples(budget: dict[str, Any]) -> dict[str, Any]:
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in budget.items()}
+
+
+__all__ = ["BUDGETS", "KINDS", "StudyPlan", "paired_bootstrap", "run_study", "study_plan", "write_study_report"]

@@ -1,0 +1,65 @@
+"""enfold study: the paired bootstrap, and both studies end to end at the smoke budget (reused on a second call)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from enfold.cli import main
+from enfold.study import paired_bootstrap, run_study, study_plan, verdict
+
+
+def test_paired_bootstrap_intervals():
+    ones, zeros = np.ones((3, 50)), np.zeros((3, 50))
+    assert paired_bootstrap(ones, zeros) == (1.0, 1.0, 1.0)
+    assert paired_bootstrap(ones, ones) == (0.0, 0.0, 0.0)
+    rng = np.random.default_rng(0)
+    a = (rng.random((3, 200)) < 0.6).astype(float)
+    b = (rng.random((3, 200)) < 0.4).astype(float)
+    mean, low, high = paired_bootstrap(a, b)
+    assert low < mean < high and 0.1 < mean < 0.3 and low > 0
+    assert verdict(low, high) == "holds" and verdict(-high, -low) == "reversed" and "not resolved" in verdict(-0.1, 0.1)
+    # a training seed that disagrees with the others widens the interval: seeds are resampled too
+    spread = np.stack([a[0], a[1], 1 - a[2]])
+    assert np.diff(paired_bootstrap(spread, b)[1:]) > np.diff(paired_bootstrap(a, b)[1:])
+    with pytest.raises(ValueError, match="seeds, items"):
+        paired_bootstrap(np.ones(4))
+
+
+def test_ablation_study_smoke_end_to_end(tmp_path):
+    out = tmp_path / "study"
+    plan = study_plan("ablation", "smoke")
+    assert plan.seeds == 2
+    report = run_study(out, plan, progress=False, say=lambda _: None).read_text()
+    for name in ("multi-level", "single-level", "future-pixels", "action-only"):
+        assert f"| {name} |" in report
+    assert "multi-level > single-level" in report and "future-pixels > action-only" in report
+    assert "R2G with z - video-only" in report and "| video-only |" in report
+    assert (out / "plots" / "success.png").stat().st_size > 1000
+    stages = json.loads((out / "stages.json").read_text())
+    assert {"train video-only seed 1", "eval action-only seed 1", "psnr multi-level seed 0", "heldout"} <= set(stages)
+    # every run was evaluated on the same episodes; the second call reuses every stage
+    episodes = {
+        tuple((e["task"], e["seed"]) for e in json.loads((out / "eval" / d / "results.json").read_text())["episodes"])
+        for d in ("multi-level-seed0", "action-only-seed1")
+    }
+    assert len(episodes) == 1
+    said = []
+    run_study(out, plan, progress=False, say=said.append)
+    assert sum("reused" in line for line in said) == len(stages) - 1  # all but the report
+    with pytest.raises(ValueError, match="other settings"):
+        run_study(out, study_plan("ablation", "smoke", seeds=1), progress=False, say=lambda _: None)
+
+
+def test_scarce_label_study_smoke_mixes_the_videos(tmp_path, capsys):
+    out = tmp_path / "scarce"
+    assert main(["study", "--study", "scarce-labels", "--budget", "smoke", "--seeds", "1", "--output", str(out)]) == 0
+    report = (out / "report.md").read_text()
+    assert "| enfold+video |" in report and "Enfold with the videos / action-only" in report
+    config = json.loads((out / "runs" / "enfold+video-seed0" / "run_config.json").read_text())["train"]
+    assert config["video_datasets"] == [str(out / "pool")] and config["video_ratio"] == 0.5
+    assert "action" not in json.loads((out / "pool" / "meta" / "info.json").read_text())["features"]
+    alone = json.loads((out / "runs" / "enfold-seed0" / "run_config.json").read_text())["train"]
+    assert alone["video_datasets"] == []
