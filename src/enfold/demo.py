@@ -213,7 +213,12 @@ def run_demo(
         )
     for run in RUNS:
         result = output / "eval" / run / "results.json"
-        log.run(f"eval {run}", result.is_file, lambda v=run: _evaluate(output, v, plan, seed, progress), say)
+        log.run(
+            f"eval {run}",
+            result.is_file,
+            lambda v=run: _evaluate(output / v / "control", output / "eval" / v, plan, progress),
+            say,
+        )
     imagined = output / "imagination" / "imagination.json"
     log.run("imagine", imagined.is_file, lambda: _imagine(output, plan, seed), say)
     report = output / "report.md"
@@ -328,19 +333,19 @@ def _train(run_dir: Path, variant: str, plan: DemoBudget, seed: int) -> None:
     )
 
 
-def _evaluate(output: Path, run: str, plan: DemoBudget, seed: int, progress: bool) -> None:
+def _evaluate(control: Path, results: Path, plan: DemoBudget, progress: bool, videos: int = 1) -> None:
     from .eval.closed_loop import evaluate
 
-    evaluate(  # the default evaluation seeds: the same initial states for both policies
-        output / run / "control",
+    evaluate(  # the default evaluation seeds: the same initial states for every policy
+        control,
         env="metaworld-mt10",
         tasks=plan.tasks,
         episodes_per_task=plan.episodes_per_task,
         replan=plan.replan_steps,
         max_episode_steps=plan.max_episode_steps,
         workers=plan.workers,
-        output=output / "eval" / run,
-        videos=1,
+        output=results,
+        videos=videos,
         progress=progress,
     )
 

@@ -23,7 +23,17 @@ from typing import Any
 
 import numpy as np
 
-from .demo import BUDGETS, DemoBudget, _cache, _finished, _StageLog, _train_config, _train_vae, resolve_budget
+from .demo import (
+    BUDGETS,
+    DemoBudget,
+    _cache,
+    _evaluate,
+    _finished,
+    _StageLog,
+    _train_config,
+    _train_vae,
+    resolve_budget,
+)
 
 KINDS = ("ablation", "scarce-labels")
 POLICY_VARIANTS = ("multi-level", "single-level", "future-pixels", "action-only")  # closed-loop success
@@ -144,7 +154,10 @@ def run_study(
             run_dir = output / "runs" / f"{name}-seed{seed}"
             result = output / "eval" / f"{name}-seed{seed}" / "results.json"
             log.run(
-                f"eval {name} seed {seed}", result.is_file, lambda r=run_dir: _evaluate(output, r, plan, progress), say
+                f"eval {name} seed {seed}",
+                result.is_file,
+                lambda r=run_dir: _evaluate(r / "control", output / "eval" / r.name, plan.budget, progress, videos=0),
+                say,
             )
     if plan.kind == "ablation":
         for seed in range(plan.seeds):
@@ -184,24 +197,6 @@ def _train(output: Path, run_dir: Path, variant: str, with_video: bool, plan: St
         **video,
     )
     train(config)
-
-
-def _evaluate(output: Path, run_dir: Path, plan: StudyPlan, progress: bool) -> None:
-    from .eval.closed_loop import evaluate
-
-    budget = plan.budget
-    evaluate(  # the default evaluation seeds: the same episodes for every variant and training seed
-        run_dir / "control",
-        env="metaworld-mt10",
-        tasks=budget.tasks,
-        episodes_per_task=budget.episodes_per_task,
-        replan=budget.replan_steps,
-        max_episode_steps=budget.max_episode_steps,
-        workers=budget.workers,
-        output=output / "eval" / run_dir.name,
-        videos=0,
-        progress=progress,
-    )
 
 
 def psnr_rows(output: Path, plan: StudyPlan) -> list[int]:
