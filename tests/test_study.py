@@ -28,6 +28,16 @@ def test_paired_bootstrap_intervals():
         paired_bootstrap(np.ones(4))
 
 
+def test_study_plans():
+    assert set(study_plan("recipe").runs()) == {"enfold", "action-only"}
+    assert study_plan("ablation").evaluated() == ("multi-level", "single-level", "future-pixels", "action-only")
+    scarce = study_plan("scarce-labels", "long")
+    assert (scarce.labelled_per_task, scarce.video_per_task, scarce.seeds) == (3, 30, 3)
+    assert scarce.runs()["enfold+video"] == ("multi-level", True)
+    with pytest.raises(ValueError, match="study must be one of"):
+        study_plan("nope")
+
+
 def test_ablation_study_smoke_end_to_end(tmp_path):
     out = tmp_path / "study"
     plan = study_plan("ablation", "smoke")

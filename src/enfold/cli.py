@@ -286,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     study = sub.add_parser(
         "study", help="the paper's supervision ablation (or the scarce-label study), seeds and intervals"
     )
-    study.add_argument("--study", default="ablation", choices=["ablation", "scarce-labels"])
+    study.add_argument("--study", default="ablation", choices=["ablation", "recipe", "scarce-labels"])
     study.add_argument("--output", default="runs/study", help="the study directory (finished stages are reused)")
     study.add_argument("--budget", default="default", help="smoke, default, long, or a factor of default (as the demo)")
     study.add_argument("--seeds", type=int, help="training seeds per run (default 3; smoke 2)")

@@ -35,7 +35,7 @@ from .demo import (
     resolve_budget,
 )
 
-KINDS = ("ablation", "scarce-labels")
+KINDS = ("ablation", "recipe", "scarce-labels")
 POLICY_VARIANTS = ("multi-level", "single-level", "future-pixels", "action-only")  # closed-loop success
 # LIBERO average success (the paper's supervision ablation) and R2G imagined-frame PSNR (dB)
 PAPER_SUCCESS = {"multi-level": 97.8, "single-level": 96.3, "future-pixels": 96.0, "action-only": 94.9}
@@ -67,6 +67,8 @@ class StudyPlan:
         """Run name -> (variant, whether the action-free videos are mixed in)."""
         if self.kind == "ablation":
             return {**{v: (v, False) for v in POLICY_VARIANTS}, "video-only": ("video-only", False)}
+        if self.kind == "recipe":  # the demo's two policies, over training seeds
+            return {"enfold": ("multi-level", False), "action-only": ("action-only", False)}
         return {
             "enfold+video": ("multi-level", True),
             "enfold": ("multi-level", False),
@@ -91,7 +93,7 @@ def study_plan(
         seeds = 2 if smoke else 3
     if seeds < 1:
         raise ValueError(f"seeds must be at least 1, got {seeds}")
-    if kind == "ablation":
+    if kind in ("ablation", "recipe"):
         return StudyPlan(kind, plan, seeds, psnr_clips_per_task=1 if smoke else 2)
     return StudyPlan(kind, plan, seeds, labelled_per_task=1 if smoke else 3, video_per_task=2 if smoke else 30)
 
@@ -126,11 +128,11 @@ def run_study(
     log.run("collect", data.is_dir, collect(data, labelled, 0), say)
     if plan.kind == "ablation":
         log.run("heldout", (output / "heldout").is_dir, collect(output / "heldout", 1, HELDOUT_SEED_OFFSET), say)
-    else:
+    elif plan.kind == "scarce-labels":
         pool = output / "pool"
         log.run("pool", pool.is_dir, collect(pool, plan.video_per_task, VIDEO_SEED_OFFSET, actions=False), say)
     # the frozen tokenizer learns from every frame there is (the videos' too: they need no labels)
-    vae_data = data if plan.kind == "ablation" else output / "pool"
+    vae_data = output / "pool" if plan.kind == "scarce-labels" else data
     log.run("vae", vae.is_dir, lambda: _train_vae(vae_data, vae, budget, 0, progress), say)
     for dataset in ("data", "pool") if plan.kind == "scarce-labels" else ("data",):
         cache = output / ("cache" if dataset == "data" else f"{dataset}-cache")
@@ -284,7 +286,7 @@ def write_study_report(output: str | Path) -> Path:
         f"Budget `{budget.name}`: {labelled} labelled demonstrations per task"
         + (
             f", {plan.video_per_task} action-free videos per task (ratio {plan.video_ratio})"
-            if plan.kind != "ablation"
+            if plan.kind == "scarce-labels"
             else ""
         )
         + f", {budget.train_steps} training steps of batch {budget.batch_size} per run, {plan.seeds} training seeds, "
@@ -316,7 +318,7 @@ def write_study_report(output: str | Path) -> Path:
             d = paired_bootstrap(success[better][0], success[worse][0])
             lines.append(f"| {better} > {worse} | {_signed(d)} | {verdict(d[1], d[2])} |")
         lines += ["", *_psnr_section(output, plan), ""]
-    else:
+    elif plan.kind == "scarce-labels":
         ratio = summary["enfold+video"][0] / summary[baseline][0] if summary[baseline][0] > 0 else float("inf")
         lines += [f"Enfold with the videos / action-only: {ratio:.2f}x (aim: >= 2x).", ""]
         for better, worse in (("enfold+video", "enfold"), ("enfold+video", "action-only"), ("enfold", "action-only")):
