@@ -100,9 +100,9 @@ BUDGETS: dict[str, DemoBudget] = {
         demos_per_task=30,
         vae_image_steps=1600,
         vae_batch_size=4,
-        train_steps=10000,
+        train_steps=8000,  # Enfold ran at 2.3-3.2 steps/s here: 10,000 of both policies passed two hours
         batch_size=16,
-        ema_decay=0.999,  # a ~1000-step average: over 10,000 steps it smooths the last tenth of the cosine schedule
+        ema_decay=0.999,  # a ~1000-step average: over 8,000 steps it smooths the last eighth of the cosine schedule
         episodes_per_task=20,
     ),
 }

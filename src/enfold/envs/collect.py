@@ -103,7 +103,7 @@ def collect_metaworld(
     try:
         with (
             context.Pool(workers) as pool,
-            tqdm(total=demos_per_task * len(tasks), desc="collect MT10", unit="demo") as bar,
+            tqdm(total=demos_per_task * len(tasks), desc="collect MetaWorld", unit="demo") as bar,
         ):
             for task in tasks:
                 kept, attempts = _collect_task(pool, bar, task, demos_per_task, seed, env_config, report)
