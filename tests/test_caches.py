@@ -212,3 +212,14 @@ def test_a_frame_separable_vae_is_cached_frame_by_frame(built, tiny_config, tmp_
         reference = vae.encode(model._future_clip(pixels))  # every window's clip through the VAE
     cached = LatentCache(separable, dataset, tiny_config, vae_identity(vae)).latents(everything)
     torch.testing.assert_close(cached, reference, atol=1e-3 * manifest["max_abs_latent"] + 1e-5, rtol=0)
+
+
+def test_random_shift_over_a_latent_cache_warns_that_the_teacher_is_not_shifted(built, tmp_path):
+    from enfold.train import trainer
+
+    dataset, path, _ = built
+    shift = ("training.random_shift=4",)
+    cfg = trainer.TrainConfig(dataset=str(dataset.root), output=str(tmp_path / "run"), steps=1, batch_size=4,
+                              latent_cache=str(path), overrides=shift, progress=False)  # fmt: skip
+    with pytest.warns(UserWarning, match="teacher's clip stays unshifted"):
+        trainer._prepare(cfg)

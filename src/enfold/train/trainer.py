@@ -14,6 +14,7 @@ import dataclasses
 import json
 import math
 import time
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -319,6 +320,12 @@ def _prepare(cfg: TrainConfig) -> _Run:
         model.enable_gradient_checkpointing()
     frame_cache = FrameCache(dataset, config, cfg.frame_cache) if cfg.frame_cache else None
     latent_cache = _open_latent_cache(cfg, dataset, config, model)
+    if latent_cache and config.training.random_shift:
+        warnings.warn(
+            "training.random_shift over a latent cache shifts only the encoder's frames: the teacher's clip stays "
+            "unshifted (on the embedded benchmark this cost Enfold 9 points; README, 'The recipe')",
+            stacklevel=2,
+        )
     windows = EnfoldWindows(dataset, config, normalizer, frame_cache=frame_cache, **latent_cache)
     video_windows, video_per_batch = _video_windows(cfg, config, dataset, model, per_rank)
     if EpochOrder.batches_per_epoch(len(windows), world, per_rank - video_per_batch) == 0:
