@@ -24,7 +24,6 @@ from typing import Any
 import numpy as np
 
 from .demo import (
-    BUDGETS,
     DemoBudget,
     _cache,
     _evaluate,
@@ -403,4 +402,4 @@ def _tuples(budget: dict[str, Any]) -> dict[str, Any]:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in budget.items()}
 
 
-__all__ = ["BUDGETS", "KINDS", "StudyPlan", "paired_bootstrap", "run_study", "study_plan", "write_study_report"]
+__all__ = ["KINDS", "StudyPlan", "paired_bootstrap", "run_study", "study_plan", "write_study_report"]
