@@ -7,8 +7,8 @@ output, so that re-running the demo reuses every finished stage (and resumes an 
   2. pool         more seeds of the same tasks, used as video only (the teacher's data)      -> pool/
   3. vae          the tiny Wan VAE trained on the dataset's frames (``enfold train-vae``)    -> vae/
   4. cache        frozen-VAE clip latents and instruction embeddings (``enfold cache``)      -> cache/, pool-cache/
-  5. warmup       the teacher's pretraining: the video-only generator on the pool and the    -> warmup/
-                  demonstrations' video (``enfold train --stage generator-warmup``)
+  5. warmup       the teacher's pretraining: the video-only generator on the pool's video     -> warmup/
+                  (without a pool, the demonstrations') (``enfold train --stage generator-warmup``)
   6. enfold       tiny Enfold: G2R + R2G + detached action head, from the warmed-up teacher  -> enfold/
   7. action-only  the same budget and seeds, action loss training the encoder (``--variant``) -> action-only/
   8. eval         closed-loop MT10 evaluation of both control exports (``enfold eval``)      -> eval/<run>/

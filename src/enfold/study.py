@@ -26,6 +26,7 @@ import numpy as np
 from .demo import (
     DemoBudget,
     _cache,
+    _cache_dir,
     _evaluate,
     _finished,
     _StageLog,
@@ -134,7 +135,7 @@ def run_study(
     vae_data = output / "pool" if plan.kind == "scarce-labels" else data
     log.run("vae", vae.is_dir, lambda: _train_vae(vae_data, vae, budget, 0, progress), say)
     for dataset in ("data", "pool") if plan.kind == "scarce-labels" else ("data",):
-        cache = output / ("cache" if dataset == "data" else f"{dataset}-cache")
+        cache = output / _cache_dir(output / dataset)
         log.run(
             f"cache {dataset}",
             (cache / "latents" / "manifest.json").is_file,
@@ -184,7 +185,7 @@ def _train(output: Path, run_dir: Path, variant: str, with_video: bool, plan: St
     video = {}
     if with_video:
         video = {"video_datasets": (str(output / "pool"),), "video_ratio": plan.video_ratio}
-        video["video_latent_caches"] = (str(output / "pool-cache" / "latents"),)
+        video["video_latent_caches"] = (str(output / _cache_dir(output / "pool") / "latents"),)
     config = _train_config(
         output,
         run_dir,
