@@ -133,15 +133,15 @@ def test_sigkill_while_writing_a_checkpoint(dataset, tmp_path):
     run = tmp_path / "run"
     script = textwrap.dedent(f"""
         import time
-        from enfold.train import checkpoint
+        from enfold import io
         from enfold.train.trainer import TrainConfig, train
-        slow = checkpoint._fsync_dir_tree
-        def slow_fsync(root):  # a slow disk: the kill lands while step-000004.tmp is being written
+        slow = io.fsync_tree
+        def slow_fsync(root):  # a slow disk: the kill lands while step-000004.incomplete is being written
             if root.name.startswith("step-000004"):
                 print("writing", flush=True)
                 time.sleep(30)
             slow(root)
-        checkpoint._fsync_dir_tree = slow_fsync
+        io.fsync_tree = slow_fsync
         train(TrainConfig(dataset={dataset!r}, output={str(run)!r}, steps=6, batch_size=4, save_every=2,
                           warmup_steps=2, progress=False))
     """)
@@ -150,7 +150,7 @@ def test_sigkill_while_writing_a_checkpoint(dataset, tmp_path):
     process.send_signal(signal.SIGKILL)
     process.wait()
     assert [p.name for p in list_checkpoints(run)] == ["step-000002"]
-    assert (run / "checkpoints" / "step-000004.tmp").exists()  # the torn write, never read
+    assert (run / "checkpoints" / "step-000004.incomplete").exists()  # the torn write, never read
     Enfold.from_pretrained(list_checkpoints(run)[-1])  # the previous checkpoint loads
     result = train(_config(dataset, run, save_every=2, resume=True))
     assert result.steps == 6 and [p.name for p in list_checkpoints(run)][-1] == "step-000006"
@@ -169,7 +169,7 @@ def test_full_disk_keeps_the_previous_checkpoint(dataset, tmp_path, monkeypatch)
     with pytest.raises(CheckpointError, match=r"No space left on device; the previous checkpoint .*step-000002"):
         train(_config(dataset, tmp_path / "run", save_every=2))
     assert [p.name for p in list_checkpoints(tmp_path / "run")] == ["step-000002"]
-    assert not (tmp_path / "run/checkpoints/step-000004.tmp").exists()
+    assert not (tmp_path / "run/checkpoints/step-000004.incomplete").exists()
     Enfold.from_pretrained(tmp_path / "run/checkpoints/step-000002")
 
 

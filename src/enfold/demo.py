@@ -35,6 +35,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .io import write_text_atomic
+
 STAGES = ("collect", "pool", "vae", "cache", "warmup", "enfold", "action-only", "eval", "imagine", "report")
 POOL_SEED_OFFSET = 5_000  # the pool's seeds of task i start at i * SEEDS_PER_TASK + 5000, past the demonstrations
 RUNS = ("enfold", "action-only")  # the two policies trained and evaluated
@@ -161,9 +163,7 @@ class _StageLog:
         self._save()
 
     def _save(self) -> None:
-        tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.entries, indent=2) + "\n")
-        tmp.replace(self.path)
+        write_text_atomic(self.path, json.dumps(self.entries, indent=2) + "\n")
 
 
 def run_demo(

@@ -53,10 +53,8 @@ from .lerobot import (
     _numpy_column,
     _read_json,
     _read_parquet,
-    begin_dataset,
-    complete_dataset,
+    dataset_directory,
     flat_stats,
-    mark_incomplete,
     write_meta,
 )
 from .stats import aggregate_stats, feature_stats, image_stats, stats_from_json
@@ -504,7 +502,8 @@ def convert_lerobot_v2(
     check_video_settings(vcodec, crf, pix_fmt)  # before anything is written
     src = read_source(source)
     final = Path(destination)
-    root = begin_dataset(final)
+    target = dataset_directory(final)
+    root = target.begin()
     report = LeRobotV2Report(final, src.version)
     options = {"reencode": reencode, "vcodec": vcodec, "crf": crf, "pix_fmt": pix_fmt}
     options["video_mb"] = video_files_size_in_mb
@@ -526,9 +525,9 @@ def convert_lerobot_v2(
         stats = _dataset_stats(src, per_episode_stats)
         info = _info(src, features, len(episodes), data_rows[-1]["dataset_to_index"], options, data_files_size_in_mb)
         write_meta(root, info, episodes, src.tasks, stats)
-        complete_dataset(root, final)
+        target.commit()
     except BaseException as err:
-        mark_incomplete(root, f"{type(err).__name__}: {err}")
+        target.abort(f"{type(err).__name__}: {err}")
         raise
     report.episodes, report.frames = len(episodes), info["total_frames"]
     report.wall_s = time.perf_counter() - started

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import shutil
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
+from ..io import AtomicDirectory, atomic_directory
 from .stats import aggregate_stats, feature_stats, image_stats, stats_from_json, stats_to_json
 from .video import (
     DEFAULT_CRF,
@@ -104,7 +103,8 @@ class LeRobotWriter:
     ) -> None:
         check_video_settings(vcodec, crf, pix_fmt)  # before anything is created on disk
         self.final_root = Path(root)
-        self.root = begin_dataset(self.final_root)
+        self._target = dataset_directory(self.final_root)
+        self.root = self._target.begin()
         self.fps, self.robot_type, self.vcodec = fps, robot_type, vcodec
         self.crf, self.pix_fmt = crf, pix_fmt
         self.chunks_size, self.data_mb, self.video_mb = chunks_size, data_files_size_in_mb, video_files_size_in_mb
@@ -247,7 +247,7 @@ class LeRobotWriter:
         try:
             self._close_files()
         finally:
-            mark_incomplete(self.root, reason)
+            self._target.abort(reason)
 
     def finalize(self, extra_meta: Mapping[str, Any] | None = None) -> Path:
         """Write the metadata and move the dataset into place; `extra_meta` adds JSON files under meta/ (LeRobot
@@ -292,37 +292,17 @@ class LeRobotWriter:
         write_meta(self.root, info, self.episodes, self.tasks, stats)
         for name, content in (extra_meta or {}).items():
             _write_json(self.root / "meta" / name, content)
-        return complete_dataset(self.root, self.final_root)
+        return self._target.commit()
 
 
 # The `.incomplete` rule, shared by the writer and the converters that assemble files themselves: a dataset is written
-# under `<root>.incomplete/` with an INCOMPLETE marker, and only a finished one is renamed to `<root>`.
+# under `<root>.incomplete/` with an INCOMPLETE marker (saying why, when it stopped early), and only a finished one is
+# fsynced and renamed to `<root>`; an existing `<root>` is refused, so a finished dataset is never overwritten.
 
 
-def begin_dataset(final_root: Path) -> Path:
-    """Create (afresh) the `.incomplete` directory a dataset for `final_root` is written into; refuses an existing
-    `final_root`, so a finished dataset is never overwritten."""
-    if final_root.exists():
-        raise FileExistsError(f"{final_root} already exists; remove it or choose another output")
-    root = final_root.with_name(final_root.name + ".incomplete")
-    if root.exists():
-        shutil.rmtree(root)  # left by an interrupted run: never mixed into a new one
-    root.mkdir(parents=True)
-    (root / INCOMPLETE_MARKER).write_text("being written; only finalize() removes this file\n")
-    return root
-
-
-def mark_incomplete(root: Path, reason: str) -> None:
-    """Say in the marker why the dataset under `root` stopped (it stays `.incomplete`)."""
-    (root / INCOMPLETE_MARKER).write_text(f"incomplete: {reason}\n")
-
-
-def complete_dataset(root: Path, final_root: Path) -> Path:
-    """Remove the marker, flush every file to disk, and move the finished dataset into place in one rename."""
-    (root / INCOMPLETE_MARKER).unlink()
-    _fsync_tree(root)
-    os.rename(root, final_root)
-    return final_root
+def dataset_directory(final_root: Path) -> AtomicDirectory:
+    """The atomic write of a dataset at `final_root` (`begin()`, then `commit()` or `abort(reason)`; or `with`)."""
+    return atomic_directory(final_root, keep_on_error=True, marker=INCOMPLETE_MARKER)
 
 
 def write_meta(
@@ -356,13 +336,6 @@ def _png(image: np.ndarray) -> bytes:
 def _write_json(path: Path, data: Any) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=4) + "\n")
-
-
-def _fsync_tree(root: Path) -> None:
-    for path in root.rglob("*"):
-        if path.is_file():
-            with open(path, "rb") as f:
-                os.fsync(f.fileno())
 
 
 # --- reading -----------------------------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..io import atomic_file
 from ..models.config import EnfoldConfig
 from ..models.enfold import EnfoldBatch
 from .lerobot import DatasetError, LeRobotDataset
@@ -113,14 +114,13 @@ class FrameCache:
     def _build(dataset: LeRobotDataset, key: str, height: int, width: int, path: Path, shape: tuple) -> None:
         from tqdm.auto import tqdm
 
-        tmp = path.with_suffix(".tmp")
-        array = np.memmap(tmp, dtype=np.uint8, mode="w+", shape=shape)
-        for episode in tqdm(dataset.episodes, desc=f"caching {key}", unit="episode", leave=False):
-            frames = dataset.camera_frames(key, episode.index, range(episode.length))
-            array[episode.start : episode.start + episode.length] = resize_frames(frames, height, width)
-        array.flush()
-        del array
-        tmp.rename(path)
+        with atomic_file(path) as tmp:
+            array = np.memmap(tmp, dtype=np.uint8, mode="w+", shape=shape)
+            for episode in tqdm(dataset.episodes, desc=f"caching {key}", unit="episode", leave=False):
+                frames = dataset.camera_frames(key, episode.index, range(episode.length))
+                array[episode.start : episode.start + episode.length] = resize_frames(frames, height, width)
+            array.flush()
+            del array
 
     def frames(self, key: str, global_indices: np.ndarray) -> np.ndarray:
         return np.asarray(self.arrays[key][global_indices])

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import statistics
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -18,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from ..io import write_text_atomic
 from .rollout import EpisodeFailure, EpisodeRecord
 
 RESULTS_JSON = "results.json"
@@ -218,15 +218,9 @@ class EvalResult:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         paths = directory / RESULTS_JSON, directory / RESULTS_MD
-        _write_atomic(paths[0], json.dumps(self.to_dict(), indent=2) + "\n")
-        _write_atomic(paths[1], markdown(self))
+        write_text_atomic(paths[0], json.dumps(self.to_dict(), indent=2) + "\n")
+        write_text_atomic(paths[1], markdown(self))
         return paths
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    partial = path.with_name(f".{path.name}.{os.getpid()}.partial")
-    partial.write_text(text)
-    partial.replace(path)
 
 
 def _percent(value: float | None) -> str:

@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
+
+from ..io import atomic_file
 
 MIN_VIDEO_HEIGHT = 256  # small renders (64x64) are upscaled by a whole factor to at least this height
 FONT_SIZE = 14
@@ -88,20 +89,18 @@ def write_episode_video(
     last = len(frames) - 1
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f".{path.stem}.{os.getpid()}.partial.mp4")
     encoder = None
-    try:
-        for step, views in enumerate(frames):
-            status = "success" if success and step == last else ("failed" if step == last else "")
-            image = compose_frame(views, [*wrapped, f"{title}  step {step}/{last}  {status}".rstrip()], scale)
-            if encoder is None:
-                encoder = VideoEncoder(partial, fps, image.shape[0], image.shape[1], crf=23, gop=max(1, fps))
-            encoder.write(image[None])
-        encoder.close()
-        encoder = None
-        partial.replace(path)
-    finally:
-        if encoder is not None:
-            encoder.container.close()
-        partial.unlink(missing_ok=True)
+    with atomic_file(path) as partial:  # `.{stem}.{pid}.partial.mp4`, removed if encoding fails
+        try:
+            for step, views in enumerate(frames):
+                status = "success" if success and step == last else ("failed" if step == last else "")
+                image = compose_frame(views, [*wrapped, f"{title}  step {step}/{last}  {status}".rstrip()], scale)
+                if encoder is None:
+                    encoder = VideoEncoder(partial, fps, image.shape[0], image.shape[1], crf=23, gop=max(1, fps))
+                encoder.write(image[None])
+            encoder.close()
+            encoder = None
+        finally:
+            if encoder is not None:
+                encoder.container.close()
     return path

@@ -20,7 +20,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import shutil
 import struct
 import time
 from collections.abc import Iterator
@@ -39,6 +38,7 @@ from ..data.windows import (
     resize_frames,
     window_indices,
 )
+from ..io import atomic_directory
 from ..models.config import EnfoldConfig
 from ..models.enfold import compose_canvas
 from ..models.text_encoder import CachedTextEncoder, HFTextEncoder, build_text_encoder
@@ -317,12 +317,10 @@ def build_latent_cache(
     np_dtype, _ = _DTYPES[dtype]
     shape = expected_latent_shape(config)
     positions = frame_separable_positions(vae, config)  # two encoder calls on a random clip
-    tmp = output.with_name(output.name + ".incomplete")
-    if tmp.exists():
-        shutil.rmtree(tmp)  # left by an interrupted build: never mixed into this one
-    tmp.mkdir(parents=True)
     began = time.perf_counter()
-    try:
+    # written to `<output>.incomplete` (a leftover of an interrupted build is removed first, never mixed in), fsynced
+    # and renamed when complete; removed on any failure
+    with atomic_directory(output) as tmp:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=dataset.num_frames, desc="encoding clips", unit="window", disable=not progress)
@@ -376,13 +374,6 @@ def build_latent_cache(
             "separable_positions": positions,
         }
         (tmp / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")
-        for path in tmp.iterdir():
-            with open(path, "rb") as f:
-                os.fsync(f.fileno())
-        os.rename(tmp, output)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return output
 
 

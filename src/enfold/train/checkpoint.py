@@ -5,14 +5,13 @@
     RUN_DIR/control/                   config.json, model.safetensors (encoder + action head), norm_stats.json
                                        [, env_config.json: how the simulator rendered the training data]
 
-A checkpoint is written into `step-XXXXXX.tmp`, every file fsynced, then renamed: a crash at any moment leaves the
-previous checkpoints as they were, and a `.tmp` directory that is never read.
+A checkpoint is written into `step-XXXXXX.incomplete` (enfold.io.atomic_directory), every file fsynced, then renamed:
+a crash at any moment leaves the previous checkpoints as they were, and an `.incomplete` directory that is never read.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import random
 import re
 import shutil
@@ -26,6 +25,7 @@ from safetensors.torch import load_file, save_file
 
 from ..data.lerobot import LeRobotDataset
 from ..data.stats import Normalizer
+from ..io import atomic_directory
 from ..models.enfold import CONTROL, WEIGHTS_NAME, Enfold, check_checkpoint_format
 from ..policy import ENV_CONFIG_NAME
 
@@ -109,27 +109,20 @@ def save_checkpoint(
 ) -> Path:
     run_dir = Path(run_dir)
     final = step_dir(run_dir, state.step)
-    tmp = final.with_name(final.name + ".tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
     try:
-        model.save_pretrained(tmp)
-        normalizer.save(tmp / "norm_stats.json")
-        training = tmp / STATE_DIR
-        training.mkdir()
-        torch.save(optimizer.state_dict(), training / "optimizer.pt")
-        torch.save(scheduler.state_dict(), training / "scheduler.pt")
-        _save_rng(training)
-        if ema is not None:
-            save_file({k: v.contiguous() for k, v in ema.items()}, training / "ema.safetensors")
-        (training / "state.json").write_text(json.dumps(state.__dict__, indent=2) + "\n")
-        _fsync_dir_tree(tmp)
-        if final.exists():  # the same step saved again (a resumed run): replace it whole
-            shutil.rmtree(final)
-        os.rename(tmp, final)
-        _fsync(final.parent)
+        # the same step saved again (a resumed run) replaces it whole
+        with atomic_directory(final, replace=True) as tmp:
+            model.save_pretrained(tmp)
+            normalizer.save(tmp / "norm_stats.json")
+            training = tmp / STATE_DIR
+            training.mkdir()
+            torch.save(optimizer.state_dict(), training / "optimizer.pt")
+            torch.save(scheduler.state_dict(), training / "scheduler.pt")
+            _save_rng(training)
+            if ema is not None:
+                save_file({k: v.contiguous() for k, v in ema.items()}, training / "ema.safetensors")
+            (training / "state.json").write_text(json.dumps(state.__dict__, indent=2) + "\n")
     except OSError as err:
-        shutil.rmtree(tmp, ignore_errors=True)
         previous = list_checkpoints(run_dir)
         intact = f"the previous checkpoint {previous[-1]} is intact" if previous else "no earlier checkpoint exists"
         raise CheckpointError(f"could not write checkpoint {final}: {err.strerror or err}; {intact}") from err
@@ -178,38 +171,16 @@ def export_control(
     ``env_config`` ({"benchmark": ..., "config": ...}, from a simulated dataset's collection record) tells
     evaluation how the training images were rendered (camera, field of view), so it renders the same ones."""
     run_dir = Path(run_dir)
-    final, tmp = run_dir / CONTROL_DIR, run_dir / (CONTROL_DIR + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    if ema is not None:
-        backup = {k: v.detach().clone() for k, v in model.state_dict().items() if k in ema}
-        model.load_state_dict(ema, strict=False)
-    try:
-        model.save_pretrained(tmp, components=CONTROL)
-    finally:
+    with atomic_directory(run_dir / CONTROL_DIR, replace=True) as tmp:
         if ema is not None:
-            model.load_state_dict(backup, strict=False)
-    normalizer.save(tmp / "norm_stats.json")
-    if env_config is not None:
-        (tmp / ENV_CONFIG_NAME).write_text(json.dumps(env_config, indent=2) + "\n")
-    _fsync_dir_tree(tmp)
-    old = run_dir / (CONTROL_DIR + ".old")
-    shutil.rmtree(old, ignore_errors=True)
-    if final.exists():
-        os.rename(final, old)
-    os.rename(tmp, final)
-    shutil.rmtree(old, ignore_errors=True)
-    return final
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_dir_tree(root: Path) -> None:
-    for path in sorted(root.rglob("*")):
-        _fsync(path)
-    _fsync(root)
+            backup = {k: v.detach().clone() for k, v in model.state_dict().items() if k in ema}
+            model.load_state_dict(ema, strict=False)
+        try:
+            model.save_pretrained(tmp, components=CONTROL)
+        finally:
+            if ema is not None:
+                model.load_state_dict(backup, strict=False)
+        normalizer.save(tmp / "norm_stats.json")
+        if env_config is not None:
+            (tmp / ENV_CONFIG_NAME).write_text(json.dumps(env_config, indent=2) + "\n")
+    return run_dir / CONTROL_DIR

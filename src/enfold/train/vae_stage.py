@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import shutil
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -44,12 +43,12 @@ from torch.utils.data import Subset
 
 from ..data.lerobot import LeRobotDataset
 from ..data.windows import EnfoldWindows, ForkSafeDataLoader
+from ..io import atomic_directory
 from ..models.config import EnfoldConfig, ViewLayout, get_preset
 from ..models.enfold import compose_canvas
 from ..models.vae import load_wan_vae, wan_vae
 
 REPORT_NAME = "vae_stage.json"
-INCOMPLETE_SUFFIX = ".incomplete"
 HOLDOUT_FRACTION = 0.05  # episodes kept out of training for the PSNR check
 INITIAL_LOGVAR = -10.0  # a fresh VAE starts with a near-deterministic posterior (std 0.007, not 1)
 MAX_WARMUP = 20
@@ -149,10 +148,8 @@ def train_vae(
     eval_rows = np.sort(rng.choice(eval_rows, size=min(eval_clips, len(eval_rows)), replace=False))
     stats_rows = np.sort(rng.choice(len(windows), size=min(stats_clips, len(windows)), replace=False))
 
-    partial = output.with_name(output.name + INCOMPLETE_SUFFIX)
-    if partial.exists():
-        shutil.rmtree(partial)  # the leftover of an interrupted run of this stage
-    partial.mkdir(parents=True)
+    writer = atomic_directory(output, keep_on_error=True)  # a failed run leaves `<output>.incomplete`
+    partial = writer.begin()  # the leftover of an interrupted run of this stage is removed first
     settings = {
         "dataset": str(Path(dataset).resolve()),
         "preset": config.name,
@@ -269,9 +266,7 @@ def train_vae(
         loss_curve=curve,
     )
     _write_json(partial / REPORT_NAME, {"status": "complete", **settings, **report.to_dict()})
-    if output.exists():
-        raise FileExistsError(f"{output} appeared while the VAE stage ran; the result is left in {partial}")
-    partial.rename(output)
+    writer.commit()  # refuses an `output` that appeared while the stage ran (the result stays in `partial`)
     return report
 
 
