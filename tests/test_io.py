@@ -1,15 +1,25 @@
 """enfold.io: the one atomic-write helper (directories and files)."""
 
+import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
+import time
 
 import pytest
 
 from enfold import io
-from enfold.io import atomic_directory, atomic_file, write_text_atomic
+from enfold.io import DirectoryLocked, atomic_directory, atomic_file, lock_directory, write_text_atomic
+
+# enfold.io on its own, without the package's imports (torch, diffusers: seconds), for the helper processes
+_IMPORT_IO = (
+    "import importlib.util; "
+    f"spec = importlib.util.spec_from_file_location('enfold_io', {io.__file__!r}); "
+    "io = importlib.util.module_from_spec(spec); spec.loader.exec_module(io)"
+)
 
 
 def test_a_completed_directory_appears_whole_and_fsynced(tmp_path, monkeypatch):
@@ -78,7 +88,8 @@ def test_sigkill_midway_leaves_only_the_partial(tmp_path):
     script = textwrap.dedent(f"""
         import time
         from pathlib import Path
-        from enfold.io import atomic_directory
+        {_IMPORT_IO}
+        atomic_directory = io.atomic_directory
         with atomic_directory(Path({str(tmp_path / "out")!r})) as partial:
             (partial / "a").write_text("a")
             print("writing", flush=True)
@@ -89,3 +100,64 @@ def test_sigkill_midway_leaves_only_the_partial(tmp_path):
     process.send_signal(signal.SIGKILL)
     process.wait()
     assert not (tmp_path / "out").exists() and (tmp_path / "out.incomplete" / "a").exists()
+
+
+# --- one writer per directory ---------------------------------------------------------------------------------------
+
+
+def _holder(tmp_path, lock_call: str):
+    """A process holding a lock (as `enfold train` would) until it is killed."""
+    script = textwrap.dedent(f"""
+        import time
+        {_IMPORT_IO}
+        lock_directory, lock_output = io.lock_directory, io.lock_output
+        with {lock_call}:
+            print("holding", flush=True)
+            time.sleep(60)
+    """)
+    process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True, cwd=tmp_path)
+    assert process.stdout.readline().strip() == "holding"
+    return process
+
+
+@pytest.mark.parametrize(
+    "command, lock_call",
+    [
+        (["train", "--dataset", "no-such-dataset", "--output", "run"], "lock_directory('run')"),
+        (["collect", "--output", "data", "--demos-per-task", "1"], "lock_output('data')"),
+        (["eval", "--checkpoint", "no-such-run", "--output", "results"], "lock_directory('results')"),
+    ],
+)
+def test_a_second_writer_is_refused_at_once_naming_the_holder(tmp_path, monkeypatch, capsys, command, lock_call):
+    from enfold.cli import main
+
+    holder = _holder(tmp_path, lock_call)
+    monkeypatch.chdir(tmp_path)
+    try:
+        started = time.perf_counter()
+        code = main(command)  # this process is the second writer
+        took = time.perf_counter() - started
+    finally:
+        holder.kill()
+        holder.wait()
+    message = capsys.readouterr().err.strip()
+    assert code == 2 and len(message.splitlines()) == 1, message
+    output = command[command.index("--output") + 1]
+    assert message.startswith(f"enfold {command[0]}: error: {output} is in use by pid {holder.pid} on host ")
+    assert f"on host {socket.gethostname()} (`" in message
+    assert took < 5  # at once: nothing was loaded or written
+    assert not (tmp_path / "run" / "checkpoints").exists() and not (tmp_path / "data.incomplete").exists()
+
+
+def test_a_killed_holder_does_not_keep_the_lock(tmp_path):
+    holder = _holder(tmp_path, "lock_directory('run')")
+    with pytest.raises(DirectoryLocked, match=f"pid {holder.pid}"):
+        lock_directory(tmp_path / "run").acquire()
+    holder.send_signal(signal.SIGKILL)
+    holder.wait()
+    assert (tmp_path / "run" / ".lock").exists()  # left behind by the killed holder, naming a dead pid
+    with lock_directory(tmp_path / "run") as lock:
+        assert json.loads(lock.path.read_text())["pid"] == os.getpid()
+        with pytest.raises(DirectoryLocked, match=f"pid {os.getpid()}"):  # a second holder in this process too
+            lock_directory(tmp_path / "run").acquire()
+    assert not (tmp_path / "run" / ".lock").exists()  # a clean release removes it

@@ -76,23 +76,32 @@ def _given(args: argparse.Namespace, *names: str) -> dict:
     return {name: getattr(args, name) for name in names if getattr(args, name) is not None}
 
 
+def _main_process() -> bool:
+    """Rank 0 of a torchrun/accelerate launch (or a plain run): the process that holds the run directory's lock."""
+    import os
+
+    return int(os.environ.get("RANK", "0")) == 0
+
+
 def _collect(args: argparse.Namespace) -> int:
     from .envs.collect import collect_metaworld
+    from .io import lock_output
 
-    report = collect_metaworld(
-        args.output,
-        demos_per_task=args.demos_per_task,
-        tasks=args.tasks,
-        views=tuple(args.views),
-        image_size=tuple(args.resolution),
-        max_episode_steps=args.max_steps,
-        seed=args.seed,
-        workers=args.workers,
-        vcodec=args.vcodec,
-        actions=not args.no_actions,
-        **_given(args, "crf", "pix_fmt", "render_scale"),
-        **({} if args.scene_fovy is None else {"scene_fovy": args.scene_fovy or None}),
-    )
+    with lock_output(args.output):  # one writer per dataset (refused at once, naming the holder)
+        report = collect_metaworld(
+            args.output,
+            demos_per_task=args.demos_per_task,
+            tasks=args.tasks,
+            views=tuple(args.views),
+            image_size=tuple(args.resolution),
+            max_episode_steps=args.max_steps,
+            seed=args.seed,
+            workers=args.workers,
+            vcodec=args.vcodec,
+            actions=not args.no_actions,
+            **_given(args, "crf", "pix_fmt", "render_scale"),
+            **({} if args.scene_fovy is None else {"scene_fovy": args.scene_fovy or None}),
+        )
     print(
         f"wrote {report.output}: {report.demos_kept} demos kept, {report.demos_dropped} dropped (failed), "
         f"{report.frames} frames, {report.wall_s:.0f} s"
@@ -106,7 +115,13 @@ def _train(args: argparse.Namespace) -> int:
     fields = {f for f in TrainConfig.__dataclass_fields__}
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in vars(args).items() if k in fields and v is not None}
     config = TrainConfig(**given, overrides=tuple(args.set or ()))
-    result = train(config)
+    if _main_process():
+        from .io import lock_directory
+
+        with lock_directory(args.output):  # one writer per run directory (refused at once, naming the holder)
+            result = train(config)
+    else:
+        result = train(config)
     if result.control is not None:  # the main process reports
         losses = ", ".join(
             f"{k} {result.first.get(k, float('nan')):.4f} -> {result.last.get(k, float('nan')):.4f}"

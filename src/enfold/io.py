@@ -132,3 +132,97 @@ def atomic_file(path: str | Path) -> Iterator[Path]:
 def write_text_atomic(path: str | Path, text: str) -> None:
     with atomic_file(path) as partial:
         partial.write_text(text)
+
+
+# --- one writer per directory -------------------------------------------------------------------------------------
+
+LOCK_NAME = ".lock"
+
+
+class DirectoryLocked(RuntimeError):
+    """Another live process writes the directory; the message names it (pid, host, command, since when)."""
+
+
+class DirectoryLock:
+    """An advisory, exclusive lock on a lock file, held by an open file descriptor (`fcntl.flock`).
+
+    The kernel drops the lock when the holder's process ends, however it ends (SIGKILL included), so a dead holder
+    never keeps it; the file's contents (pid, host, start time, command) are only there to name a live holder. A
+    clean release removes the file; one left by a killed holder is simply locked again by the next writer.
+    """
+
+    def __init__(self, path: str | Path, what: str | None = None):
+        self.path = Path(path)
+        self.what = what or str(self.path.parent)
+        self._fd: int | None = None
+
+    def acquire(self) -> DirectoryLock:
+        import fcntl
+        import json
+        import socket
+        import sys
+        import time
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise DirectoryLocked(
+                    f"{self.what} is in use by {self._holder()}; wait for it to end or choose another output"
+                ) from None
+            # the file may have been removed (a release) between our open and our lock: lock the one at the path
+            try:
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        record = {
+            "pid": os.getpid(),
+            "host": socket.gethostname(),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "command": " ".join(sys.argv),
+        }
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(record) + "\n").encode(), 0)
+        self._fd = fd
+        return self
+
+    def _holder(self) -> str:
+        import json
+
+        try:
+            record = json.loads(self.path.read_text())
+            return f"pid {record['pid']} on host {record['host']} (`{record['command']}`, since {record['started']})"
+        except (OSError, ValueError, KeyError):
+            return f"another process (its lock file {self.path} does not say which)"
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        self.path.unlink(missing_ok=True)  # while still locked: nobody can be holding the file we remove
+        os.close(self._fd)
+        self._fd = None
+
+    def __enter__(self) -> DirectoryLock:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def lock_directory(directory: str | Path) -> DirectoryLock:
+    """`with lock_directory(run_dir):` - the one writer of `run_dir` (lock file `run_dir/.lock`)."""
+    directory = Path(directory)
+    return DirectoryLock(directory / LOCK_NAME, str(directory))
+
+
+def lock_output(output: str | Path) -> DirectoryLock:
+    """The lock of an output that is written elsewhere and renamed into place (a dataset: `<output>.incomplete`
+    until complete): a sibling lock file `<output>.lock`, since the directory itself does not exist yet."""
+    output = Path(output)
+    return DirectoryLock(output.with_name(output.name + LOCK_NAME), str(output))

@@ -352,6 +352,13 @@ def _handler(args: argparse.Namespace) -> int:
                 raise ValueError(f"{args.seeds_from} has no seeds for tasks {missing} (it has {list(seeds)})")
             seeds = {t: seeds[t] for t in args.tasks}
     output = args.output or default_output(args.checkpoint, args.env)
+    from ..io import lock_directory
+
+    with lock_directory(output):  # one evaluation per results directory (refused at once, naming the holder)
+        return _evaluate_and_print(args, seeds, output)
+
+
+def _evaluate_and_print(args: argparse.Namespace, seeds: Mapping[str, Sequence[int]] | None, output: Path) -> int:
     result = evaluate(
         args.checkpoint,
         env=args.env,
