@@ -24,8 +24,10 @@ from enfold.data.stats import Normalizer
 from enfold.envs.metaworld import MetaWorldConfig
 from enfold.eval import closed_loop
 from enfold.eval.closed_loop import evaluate
+from enfold.eval.pool import FAULT_EXIT_CODE, Fault
 from enfold.eval.report import EvalResult, wilson_interval
-from enfold.eval.rollout import FAULT_EXIT_CODE, FAULTS_ENV, EvalError, EvalSetupError, check_views, run_episode
+from enfold.eval.resume import EPISODE_LOG
+from enfold.eval.rollout import EpisodeRunner, EvalError, EvalSetupError, check_views, run_episode
 from enfold.models.config import ViewLayout
 
 TASKS = ["reach-v3", "push-v3"]
@@ -58,27 +60,23 @@ def control(tmp_path_factory) -> str:
 def pool_run(control, tmp_path_factory):
     """2 workers; reach-v3 episode 1 raises at step 3 (once), push-v3 episode 1 kills its worker at step 5 (once)."""
     faults = tmp_path_factory.mktemp("faults")
-    spec = {
-        "dir": str(faults),
-        "faults": [
-            {"task": "reach-v3", "index": 1, "mode": "raise", "step": 3},
-            {"task": "push-v3", "index": 1, "mode": "exit", "step": 5},
-        ],
-    }
+    injected = [
+        Fault(("reach-v3", 1), "raise", str(faults / "fault-0"), step=3),
+        Fault(("push-v3", 1), "exit", str(faults / "fault-1"), step=5),
+    ]
     output = tmp_path_factory.mktemp("eval")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv(FAULTS_ENV, json.dumps(spec))
-        result = evaluate(
-            control,
-            tasks=TASKS,
-            episodes_per_task=2,
-            workers=2,
-            env_config=SHORT,
-            output=output,
-            videos=1,
-            progress=False,
-            episode_timeout_s=120,
-        )
+    result = evaluate(
+        control,
+        tasks=TASKS,
+        episodes_per_task=2,
+        workers=2,
+        env_config=SHORT,
+        output=output,
+        videos=1,
+        progress=False,
+        episode_timeout_s=120,
+        faults=injected,
+    )
     return result, output, faults
 
 
@@ -228,9 +226,7 @@ def test_same_seeds_give_the_same_episodes_in_process_and_in_workers(pool_run, c
     assert len({digest for *_, digest in pooled.outcomes().values()}) == 4  # different seeds, different rollouts
 
 
-def test_an_episode_failing_twice_is_an_error_not_a_failure(control, tmp_path, monkeypatch):
-    spec = {"dir": str(tmp_path), "faults": [{"task": "reach-v3", "index": 0, "mode": "raise", "times": 2}]}
-    monkeypatch.setenv(FAULTS_ENV, json.dumps(spec))
+def test_an_episode_failing_twice_is_an_error_not_a_failure(control, tmp_path):
     result = evaluate(
         control,
         tasks=["reach-v3"],
@@ -239,12 +235,48 @@ def test_an_episode_failing_twice_is_an_error_not_a_failure(control, tmp_path, m
         max_episode_steps=10,
         output=tmp_path / "out",
         progress=False,
+        faults=[Fault(("reach-v3", 0), "raise", str(tmp_path / "fault-0"), times=2)],
     )
     assert not result.complete and [(f.task, f.index, f.attempt) for f in result.errors] == [("reach-v3", 0, 2)]
     assert [(f.index, f.attempt) for f in result.retries] == [(0, 1)]
     assert [r.index for r in result.episodes] == [1] and result.per_task["reach-v3"].episodes == 1
     assert result.seeds() == {"reach-v3": [1_000_000, 1_000_001]}  # the errored episode keeps its seed
     assert "Incomplete: 1 episodes" in (tmp_path / "out" / "results.md").read_text()
+
+
+def test_an_interrupted_evaluation_resumes_its_finished_episodes(control, tmp_path, monkeypatch):
+    options = dict(tasks=["reach-v3"], episodes_per_task=3, workers=0, max_episode_steps=10, progress=False)
+    reference = evaluate(control, **options)
+    ran, original = [], EpisodeRunner.run
+
+    def run(self, job, on_step=None):
+        if kill_at is not None and len(ran) == kill_at:
+            raise KeyboardInterrupt  # the evaluation is interrupted while episode 2 runs
+        ran.append(job.index)
+        return original(self, job, on_step)
+
+    monkeypatch.setattr(EpisodeRunner, "run", run)
+    output, kill_at = tmp_path / "out", 2
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(control, output=output, videos=1, **options)
+    assert not (output / "results.json").exists() and ran == [0, 1]
+    log = output / EPISODE_LOG
+    with open(log, "a") as f:
+        f.write('{"task": "reach-v3", "index": 2, "se')  # a kill while the third line was being appended
+    ran, kill_at = [], None
+    resumed = evaluate(control, output=output, videos=1, **options)
+    assert ran == [2]  # only the unfinished episode ran again, on its own seed
+    assert resumed.outcomes() == reference.outcomes() and resumed.settings["resumed_episodes"] == 2
+    assert [r.index for r in resumed.episodes] == [0, 1, 2] and EvalResult.load(output).outcomes() == resumed.outcomes()
+    assert len(log.read_text().splitlines()) == 4  # the header and three episodes, the torn line gone
+    ran = []
+    assert evaluate(control, output=output, videos=1, **options).outcomes() == reference.outcomes() and ran == []
+
+    with pytest.raises(EvalError, match=r"holds episodes of a different evaluation \(replan differ\)"):
+        evaluate(control, output=output, videos=1, replan=4, **options)
+    other = _export(tmp_path / "other", get_preset("tiny"), seed=1)
+    with pytest.raises(EvalError, match=r"\(checkpoint_sha256 differ\)"):
+        evaluate(other, output=output, videos=1, **options)
 
 
 def test_command_line(control, tmp_path, capsys):

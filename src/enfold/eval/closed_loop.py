@@ -26,7 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from ..policy import read_env_config
+from .pool import Fault
 from .report import EvalResult
+from .resume import EpisodeLog, checkpoint_digest
 from .rollout import EpisodeJob, EvalError, EvalSetupError, RolloutSettings, load_policy, run_jobs, warm_up
 
 ENVS = ("metaworld-mt10", "libero")
@@ -239,6 +241,7 @@ def evaluate(
     seeds: Mapping[str, Sequence[int]] | None = None,
     env_config: Any | None = None,
     episode_timeout_s: float | None = None,
+    faults: Sequence[Fault] = (),
 ) -> EvalResult:
     """Evaluate a control export closed-loop; results.json, results.md and videos go to ``output`` if given.
 
@@ -248,6 +251,11 @@ def evaluate(
     ``videos`` records the first N episodes of every task. ``workers=0`` runs the episodes in this process; with
     workers, a script must call this under ``if __name__ == "__main__":`` (they are spawned), and
     ``episode_timeout_s`` kills a worker whose episode hangs (the episode is retried once).
+
+    With an ``output``, each finished episode is appended to OUTPUT/episodes.jsonl as it comes in
+    (`enfold.eval.resume`): an evaluation that was interrupted and is run again into the same output keeps its
+    finished episodes and runs only the others; one with another checkpoint or settings is refused. ``faults`` are
+    the tests' injected failures (`enfold.eval.pool.Fault`).
     """
     started = time.perf_counter()
     checkpoint = resolve_checkpoint(checkpoint)
@@ -301,11 +309,42 @@ def evaluate(
         for task in tasks
         for index, episode_seed in enumerate(seeds[task])
     ]
+    log = None
+    if output_dir is not None:
+        identity = {
+            "checkpoint_sha256": checkpoint_digest(checkpoint),
+            "env": env,
+            "env_config": bench.factory.settings,
+            "replan": replan,
+            "max_episode_steps": max_steps,
+            "device": device,
+            "videos_per_task": videos,
+            "seeds": seeds,
+        }
+        log = EpisodeLog(output_dir, identity)  # refuses an output holding another evaluation's episodes
+    finished = dict(log.records) if log is not None else {}
+    todo = [job for job in jobs if job.key not in finished]
     if workers == 0:
         warm_up(policy)
     else:
         policy = None  # each worker loads its own copy; this one only checked that the checkpoint loads
-    outcome = run_jobs(jobs, settings, workers, progress, f"eval {env}", policy, episode_timeout_s)
+    try:
+        outcome = run_jobs(
+            todo,
+            settings,
+            workers,
+            progress,
+            f"eval {env}",
+            policy,
+            episode_timeout_s,
+            faults=faults,
+            on_record=log.append if log is not None else None,
+        )
+    finally:
+        if log is not None:
+            log.close()
+    ran = {(r.task, r.index): r for r in outcome.records}
+    records = [finished.get(job.key) or ran[job.key] for job in jobs if job.key in finished or job.key in ran]
     described = {
         "checkpoint": str(checkpoint),
         "env": env,
@@ -324,11 +363,12 @@ def evaluate(
         "device": device,
         "gl_backend": os.environ.get("MUJOCO_GL"),
         "videos_per_task": videos,
+        "resumed_episodes": len(finished),  # finished by an earlier, interrupted run into this output
     }
     result = EvalResult.build(
         described,
         tasks,
-        outcome.records,
+        records,
         outcome.retries,
         outcome.errors,
         time.perf_counter() - started,

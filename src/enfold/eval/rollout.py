@@ -11,47 +11,36 @@ Determinism: an episode's initial state is a function of its seed (``env.reset(s
 is restarted from the same seed (``policy.reseed(seed)``); workers compute with one torch thread. So an episode's
 outcome depends on (checkpoint, task, seed) only, not on which worker ran it or on what it ran before.
 
-Crashes: an episode whose worker raises, or whose worker process dies, is reported and run once more (by a live or a
-replacement worker). A second failure is recorded as an error of that episode, never counted as a task failure and
-never dropped. Set-up failures (the checkpoint does not load, the simulator does not start, the views do not fit) are
-not episode failures: they stop the evaluation at once with the worker's message.
+Crashes (`enfold.eval.pool`, the generic crash-tolerant worker pool): an episode whose worker raises, or whose worker
+process dies, is reported and run once more (by a live or a replacement worker). A second failure is recorded as an
+error of that episode, never counted as a task failure and never dropped. Set-up failures (the checkpoint does not
+load, the simulator does not start, the views do not fit) are not episode failures: they stop the evaluation at once
+with the worker's message.
 """
 
 from __future__ import annotations
 
-import collections
 import hashlib
-import json
 import logging
-import multiprocessing
-import multiprocessing.connection
-import os
 import time
-import traceback
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager, suppress
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-logger = logging.getLogger(__name__)
+from .pool import Fault, JobFailure, SetupError, run_pool
 
-# Test hook: a JSON object {"dir": DIR, "faults": [{"task", "index", "mode": "exit"|"raise", "times", "step"}]}.
-# In worker processes only, the episode (task, index) raises (mode "raise") or kills its process with os._exit
-# ("exit") when it reaches step ``step`` (default 1), for its first ``times`` runs (default 1), counted in DIR.
-FAULTS_ENV = "ENFOLD_EVAL_FAULTS"
-MAX_ATTEMPTS = 2  # a failed episode is retried once
-FAULT_EXIT_CODE = 77
-STOP_GRACE_S = 1.0  # how long finished workers get to exit on their own
+logger = logging.getLogger(__name__)
 
 
 class EvalError(RuntimeError):
     """An evaluation that cannot run or finish; the message says what to change."""
 
 
-class EvalSetupError(EvalError):
+class EvalSetupError(EvalError, SetupError):
     """A failure that no retry can fix (checkpoint, simulator start, views): stops the evaluation at once."""
 
 
@@ -96,6 +85,10 @@ class EpisodeJob:
     def key(self) -> tuple[str, int]:
         return self.task, self.index
 
+    @property
+    def label(self) -> str:
+        return f"{self.task} episode {self.index} (seed {self.seed})"
+
 
 @dataclass
 class EpisodeRecord:
@@ -136,7 +129,7 @@ class EpisodeFailure:
 
 
 @dataclass
-class PoolOutcome:
+class RolloutOutcome:
     """Finished episodes, the failures that were retried, and the episodes that failed every attempt."""
 
     records: list[EpisodeRecord]
@@ -321,86 +314,19 @@ def torch_threads(count: int) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-# --- fault injection (tests) ------------------------------------------------------------------------------------------
+def episode_runner(settings: RolloutSettings, worker: int | None) -> EpisodeRunner:
+    """A worker's runner (`enfold.eval.pool`): one torch thread, the policy loaded once and warmed up."""
+    import torch
+
+    torch.set_num_threads(1)
+    policy = load_policy(settings.checkpoint, settings.device)
+    warm_up(policy)
+    return EpisodeRunner(policy, settings, worker)
 
 
-def _fault_hook(job: EpisodeJob, in_worker: bool = True) -> Callable[[int], None] | None:
-    """The injected fault of ``job``, if FAULTS_ENV names one (in this process only "raise" faults fire)."""
-    spec = os.environ.get(FAULTS_ENV)
-    if not spec:
-        return None
-    config = json.loads(spec)
-    for number, fault in enumerate(config["faults"]):
-        if fault["mode"] not in ("exit", "raise"):
-            raise ValueError(f"{FAULTS_ENV}: fault mode must be 'exit' or 'raise', got {fault['mode']!r}")
-        if not in_worker and fault["mode"] == "exit":
-            continue  # os._exit here would end the caller's process, not a worker
-        if fault["task"] == job.task and int(fault["index"]) == job.index:
-            return _make_fault(Path(config["dir"]) / f"fault-{number}", fault)
-    return None
-
-
-def _make_fault(counter: Path, fault: Mapping[str, Any]) -> Callable[[int], None]:
-    def hook(step: int) -> None:
-        if step != int(fault.get("step", 1)):
-            return
-        fired = len(counter.read_text().splitlines()) if counter.exists() else 0
-        if fired >= int(fault.get("times", 1)):
-            return
-        with open(counter, "a") as f:
-            f.write(f"{os.getpid()}\n")
-        if fault["mode"] == "exit":
-            os._exit(FAULT_EXIT_CODE)
-        raise RuntimeError(f"injected fault in {fault['task']} episode {fault['index']} at step {step}")
-
-    return hook
-
-
-# --- worker processes -------------------------------------------------------------------------------------------------
-
-
-def _worker_main(worker: int, conn: multiprocessing.connection.Connection, settings: RolloutSettings) -> None:
-    """A worker: load the policy once, report ready, then run the jobs it is sent until it gets None."""
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-        policy = load_policy(settings.checkpoint, settings.device)
-        warm_up(policy)
-    except BaseException as err:
-        conn.send(("fatal", _describe(err)))
-        return
-    runner = EpisodeRunner(policy, settings, worker)
-    conn.send(("ready", None))
-    try:
-        while (job := conn.recv()) is not None:
-            try:
-                record = runner.run(job, _fault_hook(job))
-            except EvalSetupError as err:
-                conn.send(("fatal", _describe(err)))
-                return
-            except Exception as err:
-                conn.send(("failed", f"{_describe(err)}\n{traceback.format_exc(limit=-4)}"))
-            else:
-                conn.send(("done", record))
-    except (EOFError, KeyboardInterrupt):  # the parent went away or was interrupted: just stop
-        pass
-    finally:
-        runner.close()
-
-
-def _describe(err: BaseException) -> str:
-    return f"{type(err).__name__}: {err}"
-
-
-@dataclass
-class _Worker:
-    id: int
-    process: multiprocessing.process.BaseProcess
-    conn: multiprocessing.connection.Connection
-    ready: bool = False
-    job: EpisodeJob | None = None
-    job_started: float = 0.0
+def _failure(failure: JobFailure) -> EpisodeFailure:
+    job = failure.job
+    return EpisodeFailure(job.task, job.index, job.seed, failure.attempt, failure.worker, failure.reason)
 
 
 def run_jobs(
@@ -411,210 +337,50 @@ def run_jobs(
     description: str = "eval",
     policy: Any | None = None,
     episode_timeout_s: float | None = None,
-) -> PoolOutcome:
+    faults: Sequence[Fault] = (),
+    on_record: Callable[[EpisodeRecord], None] | None = None,
+) -> RolloutOutcome:
     """Run every job once (twice if the first attempt fails) in ``workers`` spawned processes, or here if 0.
 
     With ``workers=0`` the episodes run in this process on ``policy`` (loaded from the checkpoint if None).
     ``episode_timeout_s`` (workers only): a worker whose episode runs longer is killed and the episode retried.
-    Records come back sorted by (task order in ``jobs``, index).
+    ``on_record`` is called (in this process) with each finished episode as it comes in; ``faults`` are the tests'
+    injected failures (`enfold.eval.pool.Fault`, keyed by (task, index)). Records come back sorted by (task order in
+    ``jobs``, index).
     """
-    from tqdm.auto import tqdm
+    successes = [0]
 
-    if workers < 0:
-        raise ValueError(f"workers must be >= 0, got {workers}")
+    def done(job: EpisodeJob, record: EpisodeRecord, attempts: int) -> dict[str, str]:
+        record.attempts = attempts
+        successes[0] += record.success
+        if on_record is not None:
+            on_record(record)
+        return {"success": f"{successes[0]}"}
+
     keys = [job.key for job in jobs]
-    if len(set(keys)) != len(keys):
-        raise ValueError("two jobs share a (task, index)")
-    started = time.perf_counter()
-    bar = tqdm(total=len(jobs), desc=description, unit="episode", disable=not progress, dynamic_ncols=True)
-    state = _Schedule(jobs, bar, progress)
-    try:
-        if workers == 0:
-            _run_here(state, settings, policy)
-        else:
-            _run_pool(state, settings, min(workers, len(jobs)), episode_timeout_s)
-    finally:
-        bar.close()
-    order = {key: position for position, key in enumerate(keys)}
-    records = sorted(state.records.values(), key=lambda r: order[(r.task, r.index)])
-    return PoolOutcome(records, state.retries, state.errors, time.perf_counter() - started)
-
-
-class _Schedule:
-    """Pending jobs, attempts, and what happened to each; shared by the pool and the in-process runner."""
-
-    def __init__(self, jobs: Sequence[EpisodeJob], bar: Any, progress: bool) -> None:
-        self.pending = collections.deque(jobs)
-        self.attempts: dict[tuple[str, int], int] = collections.Counter()
-        self.records: dict[tuple[str, int], EpisodeRecord] = {}
-        self.retries: list[EpisodeFailure] = []
-        self.errors: list[EpisodeFailure] = []
-        self.bar, self.progress = bar, progress
-        self.successes = 0
-
-    def start(self, job: EpisodeJob) -> None:
-        self.attempts[job.key] += 1
-
-    def done(self, record: EpisodeRecord) -> None:
-        record.attempts = self.attempts[(record.task, record.index)]
-        self.records[(record.task, record.index)] = record
-        self.successes += record.success
-        self.bar.update(1)
-        self.bar.set_postfix(success=f"{self.successes}/{len(self.records)}", retried=len(self.retries))
-
-    def failed(self, job: EpisodeJob, worker: int | None, reason: str) -> None:
-        attempt = self.attempts[job.key]
-        failure = EpisodeFailure(job.task, job.index, job.seed, attempt, worker, reason)
-        where = f"worker {worker}" if worker is not None else "the evaluation"
-        head = reason.splitlines()[0] if reason else "no reason given"
-        if attempt < MAX_ATTEMPTS:
-            self.retries.append(failure)
-            self.pending.appendleft(job)
-            self._say(f"{where} failed on {job.task} episode {job.index} (seed {job.seed}): {head}; retrying it once")
-        else:
-            self.errors.append(failure)
-            self.bar.update(1)
-            self._say(
-                f"{where} failed again on {job.task} episode {job.index} (seed {job.seed}): {head}; "
-                "recorded as an error, not as a task failure"
-            )
-
-    def _say(self, message: str) -> None:
-        if self.progress:
-            self.bar.write(message)
-        logger.warning(message)
-
-
-def _run_here(state: _Schedule, settings: RolloutSettings, policy: Any | None) -> None:
-    with torch_threads(1):
-        if policy is None:
-            policy = load_policy(settings.checkpoint, settings.device)
-            warm_up(policy)
-        runner = EpisodeRunner(policy, settings, None)
+    with torch_threads(1) if workers == 0 else nullcontext():
+        local = None
+        if workers == 0 and policy is not None:
+            local = EpisodeRunner(policy, settings, None)
         try:
-            while state.pending:
-                job = state.pending.popleft()
-                state.start(job)
-                try:
-                    record = runner.run(job, _fault_hook(job, in_worker=False))
-                except EvalSetupError:
-                    raise
-                except Exception as err:
-                    state.failed(job, None, f"{_describe(err)}\n{traceback.format_exc(limit=-4)}")
-                else:
-                    state.done(record)
+            outcome = run_pool(
+                jobs,
+                episode_runner,
+                settings,
+                workers,
+                local_runner=local,
+                progress=progress,
+                description=description,
+                timeout_s=episode_timeout_s,
+                faults=faults,
+                on_done=done,
+                setup_error=EvalSetupError,
+                process_name="enfold-eval",
+            )
         finally:
-            runner.close()
-
-
-def _time_left(workers: Mapping[int, _Worker], timeout_s: float | None) -> float | None:
-    """Seconds until the first running episode would exceed ``timeout_s`` (None: wait without a limit)."""
-    started = [w.job_started for w in workers.values() if w.job is not None]
-    if timeout_s is None or not started:
-        return None
-    return max(0.0, min(started) + timeout_s - time.monotonic())
-
-
-def _run_pool(state: _Schedule, settings: RolloutSettings, count: int, episode_timeout_s: float | None) -> None:
-    context = multiprocessing.get_context("spawn")  # a fresh interpreter and GL context per worker, nothing forked
-    workers: dict[int, _Worker] = {}
-    next_id = 0
-
-    def spawn() -> None:
-        nonlocal next_id
-        parent, child = context.Pipe()
-        process = context.Process(
-            target=_worker_main, args=(next_id, child, settings), name=f"enfold-eval-{next_id}", daemon=True
-        )
-        process.start()
-        child.close()  # so the parent sees EOF when the worker dies
-        workers[next_id] = _Worker(next_id, process, parent)
-        next_id += 1
-
-    def assign(worker: _Worker) -> None:
-        worker.job = None
-        if not state.pending:
-            return
-        job = state.pending.popleft()
-        try:
-            worker.conn.send(job)
-        except OSError:  # the worker is gone; its sentinel reports it, and the job waits for another worker
-            state.pending.appendleft(job)
-            return
-        worker.job, worker.job_started = job, time.monotonic()
-        state.start(job)
-
-    def lost(worker: _Worker, reason: str | None = None) -> None:
-        """A worker process ended: retry its episode, and replace it while enough work is left for one more."""
-        worker.process.join(timeout=5)
-        code = worker.process.exitcode
-        del workers[worker.id]
-        worker.conn.close()
-        if not worker.ready:
-            raise EvalSetupError(
-                f"evaluation worker {worker.id} died while starting (exit code {code}; its stderr is above). Workers "
-                "are spawned, so a script that evaluates with workers must call it under `if __name__ == '__main__':`"
-            )
-        if worker.job is not None:
-            state.failed(worker.job, worker.id, reason or f"worker process {worker.id} died (exit code {code})")
-        if state.pending and (not workers or len(state.pending) > len(workers)):
-            spawn()
-
-    finished = False
-    try:
-        for _ in range(count):
-            spawn()
-        while state.pending or any(w.job is not None for w in workers.values()):
-            for idle in [w for w in workers.values() if w.ready and w.job is None]:
-                assign(idle)  # a retried job may be waiting while a worker sits idle
-            waitables = {w.conn: w for w in workers.values()} | {w.process.sentinel: w for w in workers.values()}
-            for ready in multiprocessing.connection.wait(list(waitables), _time_left(workers, episode_timeout_s)):
-                worker = waitables[ready]
-                if worker.id not in workers:
-                    continue  # already handled through its other handle
-                try:
-                    message = worker.conn.recv() if worker.conn.poll() else None
-                except (EOFError, OSError):  # the worker's end closed: it exited
-                    message = None
-                if message is None:
-                    lost(worker)
-                    continue
-                kind, payload = message
-                if kind == "fatal":
-                    raise EvalSetupError(payload)
-                if kind == "ready":
-                    worker.ready = True
-                elif kind == "done":
-                    state.done(payload)
-                elif kind == "failed":
-                    state.failed(worker.job, worker.id, payload)
-                assign(worker)
-            if episode_timeout_s is not None:
-                for worker in list(workers.values()):
-                    if worker.job is not None and time.monotonic() - worker.job_started > episode_timeout_s:
-                        worker.process.kill()  # hung (a simulator or GL deadlock): its episode is retried
-                        lost(worker, f"worker process {worker.id} killed: episode ran over {episode_timeout_s:g} s")
-        finished = True
-    finally:
-        _stop_workers(list(workers.values()), graceful=finished)
-
-
-def _stop_workers(workers: Sequence[_Worker], graceful: bool) -> None:
-    """Tell the workers to stop and reap them; after an error or an interrupt (or a slow exit), terminate them.
-
-    Every result is in by then, so a worker still tearing its interpreter down has nothing left to lose.
-    """
-    for worker in workers:
-        if graceful:
-            with suppress(OSError):
-                worker.conn.send(None)
-    deadline = time.monotonic() + (STOP_GRACE_S if graceful else 0.0)
-    for worker in workers:
-        worker.process.join(timeout=max(0.0, deadline - time.monotonic()))
-        if worker.process.is_alive():
-            worker.process.terminate()
-            worker.process.join(timeout=5)
-        if worker.process.is_alive():
-            worker.process.kill()
-            worker.process.join(timeout=5)
-        worker.conn.close()
+            if local is not None:
+                local.close()
+    records = [outcome.results[key] for key in keys if key in outcome.results]
+    return RolloutOutcome(
+        records, [_failure(f) for f in outcome.retries], [_failure(f) for f in outcome.errors], outcome.wall_s
+    )
