@@ -234,3 +234,19 @@ def test_two_process_ddp_on_cpu(dataset, tmp_path):
     model = Enfold.from_pretrained(run / "checkpoints/step-000003")
     assert all(torch.isfinite(v).all() for v in model.state_dict().values())
     assert (run / "control/model.safetensors").is_file()
+
+
+def test_metrics_survive_a_torn_line_and_a_fresh_run_starts_them_afresh(tmp_path):
+    from enfold.train.metrics import MetricsLogger
+
+    logger = MetricsLogger(tmp_path)
+    for step in (1, 2, 3):
+        logger.log(step, {"loss/action": 0.5})
+    logger.close()
+    with open(tmp_path / "metrics.jsonl", "a") as f:
+        f.write('{"step": 4, "loss/ac')  # a kill while step 4's line was being appended
+    assert [r["step"] for r in read_metrics(tmp_path)] == [1, 2, 3]
+    MetricsLogger(tmp_path, resume_step=2).close()  # resuming from step 2's checkpoint
+    assert [r["step"] for r in read_metrics(tmp_path)] == [1, 2]
+    MetricsLogger(tmp_path).close()  # a fresh run (no checkpoint to resume): a killed attempt's records go
+    assert read_metrics(tmp_path) == []

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 from pathlib import Path
 from typing import Any
+
+from ..io import write_text_atomic
 
 METRICS_FILE = "metrics.jsonl"
 LOSS_KEYS = ("g2r", "r2g", "action")
@@ -16,9 +19,10 @@ class MetricsLogger:
     ) -> None:
         self.run_dir = Path(run_dir)
         self.path = self.run_dir / METRICS_FILE
+        kept = []  # a fresh run starts the file afresh (a killed earlier attempt's records are not this run's)
         if resume_step and self.path.exists():  # drop records past the checkpoint we resume from
-            kept = [line for line in self.path.read_text().splitlines() if json.loads(line)["step"] <= resume_step]
-            self.path.write_text("".join(line + "\n" for line in kept))
+            kept = [record for record in _records(self.path) if record["step"] <= resume_step]
+        write_text_atomic(self.path, "".join(json.dumps(record) + "\n" for record in kept))
         self.file = open(self.path, "a")  # noqa: SIM115 (kept open for the run)
         try:
             from torch.utils.tensorboard import SummaryWriter
@@ -55,7 +59,17 @@ def read_metrics(run_dir: str | Path) -> list[dict[str, Any]]:
     path = Path(run_dir) / METRICS_FILE
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: is {run_dir} a training run directory?")
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return _records(path)
+
+
+def _records(path: Path) -> list[dict[str, Any]]:
+    """The file's records; a last line torn by a kill while it was appended is left out."""
+    lines = path.read_text().split("\n")
+    records = [json.loads(line) for line in lines[:-1] if line.strip()]
+    if lines[-1].strip():  # no newline after it: it was being written
+        with contextlib.suppress(ValueError):
+            records.append(json.loads(lines[-1]))
+    return records
 
 
 def plot_run(run_dir: str | Path, output: str | Path | None = None, smooth: int = 20) -> Path:

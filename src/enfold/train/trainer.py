@@ -33,6 +33,7 @@ from ..data.windows import (
     normalizer_from_dataset,
     windows_loader,
 )
+from ..io import write_text_atomic
 from ..models.config import EnfoldConfig, apply_overrides, get_preset
 from ..models.enfold import CONTROL, WEIGHTS_NAME, Enfold, EnfoldBatch, check_checkpoint_format
 from .checkpoint import (
@@ -365,8 +366,9 @@ def _prepare(cfg: TrainConfig) -> _Run:
     ddp_model, optimizer = accelerator.prepare(model, optimizer)
     if accelerator.is_main_process:
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "run_config.json").write_text(
-            json.dumps({"train": dataclasses.asdict(cfg), "model": config.to_dict()}, indent=2) + "\n"
+        write_text_atomic(
+            run_dir / "run_config.json",
+            json.dumps({"train": dataclasses.asdict(cfg), "model": config.to_dict()}, indent=2) + "\n",
         )
     return _Run(
         cfg, config, accelerator, run_dir, dataset, normalizer, windows, video_windows, video_per_batch, model,
