@@ -28,7 +28,7 @@ from enfold import Enfold, get_preset
 from enfold.data.stats import Normalizer
 from enfold.policy import ControlPolicy
 from enfold.serve import ObservationMapping, PolicyServer, RequestError, add_command, wire
-from enfold.serve.server import server_from_args
+from enfold.serve.server import LogLimiter, TokenBucket, server_from_args
 
 # openpi-client 0.1.2 calls websockets' connect() outside a context manager, which websockets >= 14 flags
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
@@ -113,7 +113,7 @@ class CountingPolicy:
 @pytest.fixture(scope="module")
 def served(control_dir):
     policy = CountingPolicy(ControlPolicy.load(control_dir))
-    server = PolicyServer(policy, port=0, api_key=API_KEY, max_message_bytes=MAX_MESSAGE).start()
+    server = PolicyServer(policy, port=0, api_key=API_KEY, max_message_bytes=MAX_MESSAGE, rate_limit=None).start()
     assert policy.calls == 2, "the server must warm up (2 inferences) before it binds its port"
     yield server
     server.stop()
@@ -341,6 +341,81 @@ def test_inference_runs_off_the_event_loop(control_dir, reference):
     np.testing.assert_array_equal(result["actions"], expected_chunk(reference, obs, 5)[0])
     with pytest.raises(urllib.error.URLError):
         healthz(server.port, timeout=2)  # stopped: the port is closed
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_token_bucket_allows_a_burst_then_the_rate():
+    clock = FakeClock()
+    bucket = TokenBucket(rate=10, burst=3, clock=clock)
+    assert [bucket.delay() for _ in range(3)] == [0.0, 0.0, 0.0]  # the burst
+    assert bucket.delay() == pytest.approx(0.1) and bucket.delay() == pytest.approx(0.2)  # then 10 a second
+    clock.now = 10.0  # idle: the bucket refills to its burst, no more
+    assert [bucket.delay() for _ in range(3)] == [0.0, 0.0, 0.0] and bucket.delay() == pytest.approx(0.1)
+
+
+def test_log_limiter_holds_back_and_counts(caplog):
+    clock = FakeClock()
+    limiter = LogLimiter(3, window_s=60, clock=clock)
+    with caplog.at_level("WARNING", logger="enfold.serve.server"):
+        for i in range(50):
+            limiter.warning("request", "10.0.0.1", "refused %d", i)
+        limiter.warning("request", "10.0.0.2", "another client")  # its own allowance
+        limiter.warning("handshake", "10.0.0.1", "another kind")
+        clock.now = 61.0
+        limiter.warning("request", "10.0.0.1", "next minute")
+    messages = [r.getMessage() for r in caplog.records]
+    assert messages == [
+        "refused 0",
+        "refused 1",
+        "refused 2",
+        "another client",
+        "another kind",
+        "47 more request warnings about 10.0.0.1 were held back in 61 s",
+        "next minute",
+    ]
+    memory = LogLimiter(1, clock=clock)
+    for i in range(LogLimiter.MAX_KEYS + 100):  # a client on ever new addresses: the table stays bounded
+        memory.warning("request", f"client-{i}", "x")
+    assert len(memory._keys) <= LogLimiter.MAX_KEYS
+
+
+def test_rate_and_log_limits_on_a_flooding_connection(control_dir, caplog):
+    policy = ControlPolicy.load(control_dir)
+    with (
+        caplog.at_level("WARNING", logger="enfold.serve.server"),
+        PolicyServer(policy, port=0, warmup_steps=0, rate_limit=20, rate_burst=2, log_rate=5) as server,
+    ):
+        with connect(f"ws://127.0.0.1:{server.port}") as flood:
+            flood.recv()  # metadata
+            started = time.perf_counter()
+            for _ in range(12):  # bad frames, back to back: answered at 20 a second after a burst of 2
+                flood.send(b"\xc1")
+                assert flood.recv().startswith("bad request: ")
+            flooded_s = time.perf_counter() - started
+        polite = client(server, api_key=None)  # a new connection has its own allowance: answered at once
+        started = time.perf_counter()
+        assert polite.infer(libero_observation(1))["actions"].shape[0] == policy.config.temporal.action_horizon
+        polite_s = time.perf_counter() - started
+    assert flooded_s >= (12 - 2) / 20 * 0.95, flooded_s
+    assert polite_s < flooded_s
+    refused = [r for r in caplog.records if "refused" in r.getMessage()]
+    assert len(refused) == 5  # the other 7 warnings about this client are held back
+
+
+def test_limits_on_the_command_line(control_dir):
+    server = server_from_args(_parse(str(control_dir)))
+    assert (server.rate_limit, server.rate_burst, server.warnings.per_window) == (50.0, 50.0, 20)
+    server = server_from_args(_parse(str(control_dir), "--rate-limit", "0", "--log-rate", "0"))
+    assert server.rate_limit is None and server.warnings.per_window == 0
+    with pytest.raises(ValueError, match="rate_burst must be >= 1"):
+        server_from_args(_parse(str(control_dir), "--rate-burst", "0.5"))
 
 
 def test_wire_format_is_openpi_msgpack_numpy():

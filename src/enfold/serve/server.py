@@ -26,6 +26,12 @@ it) works against this server unchanged. The protocol:
   other clients never notice. A frame over ``--max-message-mb`` is refused unread: the connection is closed with
   code 1009 (message too big), as websockets does. Past ``--max-connections`` open connections a handshake is
   refused with HTTP 503.
+- **limits**: each connection is held to ``--rate-limit`` requests per second (a token bucket of ``--rate-burst``
+  requests): a request over it waits, unanswered, until the bucket allows it, so a client that floods one
+  connection (well-formed frames or not) is slowed to the limit and nobody else notices; a well-behaved client under
+  the limit never waits. Warnings about one client (refused requests, refused handshakes) are logged at most
+  ``--log-rate`` times a minute per client address and kind; what is held back is counted in one line when the
+  minute ends, so a hostile client cannot fill the disk with warnings.
 
 Inference runs on one worker thread, off the event loop, so handshakes, /healthz and error replies stay prompt while
 a chunk is computed; requests from all clients are answered in arrival order. Only the encoder and the action head
@@ -68,6 +74,81 @@ DEFAULT_MAX_MESSAGE_BYTES = 64 * 2**20
 API_KEY_ENV = "ENFOLD_SERVE_API_KEY"
 HEALTH_PATH = "/healthz"
 WARMUP_INSTRUCTION = "warm up"
+DEFAULT_RATE_LIMIT = 50.0  # requests per second per connection (a robot asks for a chunk a few times a second)
+DEFAULT_LOG_RATE = 20  # warnings per minute per client address and kind
+LOG_WINDOW_S = 60.0
+
+
+class TokenBucket:
+    """``rate`` tokens a second, at most ``burst`` held; `delay()` takes one and says how long to wait for it."""
+
+    def __init__(self, rate: float, burst: float, clock: Callable[[], float] = time.monotonic) -> None:
+        self.rate, self.burst, self.clock = rate, burst, clock
+        self.tokens, self.updated = burst, clock()
+
+    def delay(self) -> float:
+        now = self.clock()
+        self.tokens = min(self.burst, self.tokens + (now - self.updated) * self.rate)
+        self.updated = now
+        self.tokens -= 1.0
+        return 0.0 if self.tokens >= 0 else -self.tokens / self.rate
+
+
+class LogLimiter:
+    """At most ``per_window`` warnings per (kind, client address) in each ``window_s``; the rest are counted and
+    reported in one line when the key logs again after its window ended (0: no limit). Bounded in memory."""
+
+    MAX_KEYS = 4096
+
+    def __init__(
+        self,
+        per_window: int,
+        window_s: float = LOG_WINDOW_S,
+        log: logging.Logger | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.per_window, self.window_s, self.clock = per_window, window_s, clock
+        self.log = log or logger
+        self._keys: dict[tuple[str, str], list[float]] = {}  # key -> [window start, logged, held back]
+
+    def warning(self, kind: str, client: str, message: str, *args: Any) -> None:
+        if self.per_window <= 0:
+            self.log.warning(message, *args)
+            return
+        now = self.clock()
+        key = (kind, client)
+        entry = self._keys.get(key)
+        if entry is None or now - entry[0] >= self.window_s:
+            if entry is not None and entry[2]:
+                self.log.warning(
+                    "%d more %s warnings about %s were held back in %.0f s", entry[2], kind, client, now - entry[0]
+                )
+            if len(self._keys) >= self.MAX_KEYS:
+                self._forget(now)
+            entry = self._keys[key] = [now, 0, 0]
+        if entry[1] < self.per_window:
+            entry[1] += 1
+            self.log.warning(message, *args)
+        else:
+            entry[2] += 1
+
+    def _forget(self, now: float) -> None:
+        """Drop the keys whose window ended (their held-back counts are reported), then the oldest if still full."""
+        for key, (start, _, held) in list(self._keys.items()):
+            if now - start >= self.window_s:
+                if held:
+                    self.log.warning("%d more %s warnings about %s were held back", held, *key)
+                del self._keys[key]
+        while len(self._keys) >= self.MAX_KEYS:
+            key = min(self._keys, key=lambda k: self._keys[k][0])
+            if self._keys[key][2]:
+                self.log.warning("%d more %s warnings about %s were held back", self._keys[key][2], *key)
+            del self._keys[key]
+
+
+def _client(address: Any) -> str:
+    """A client's address without its port (a reconnecting client gets a new port each time)."""
+    return str(address[0]) if isinstance(address, tuple) and address else str(address)
 
 
 def _describe(err: BaseException) -> str:
@@ -90,7 +171,12 @@ class PolicyServer:
         warmup_steps: int = 2,
         seed: int = 0,
         max_connections: int = 32,
+        rate_limit: float | None = DEFAULT_RATE_LIMIT,
+        rate_burst: float | None = None,
+        log_rate: int = DEFAULT_LOG_RATE,
     ) -> None:
+        """``rate_limit``: requests per second per connection (None or 0: no limit), in bursts of ``rate_burst``
+        (default: one second's worth, at least 1); ``log_rate``: warnings a minute per client and kind (0: all)."""
         if api_key is not None and not api_key:
             raise ValueError("the API key must not be empty (leave it out to serve without one)")
         if max_message_bytes < 1024:
@@ -99,6 +185,15 @@ class PolicyServer:
             raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps}")
         if max_connections < 1:
             raise ValueError(f"max_connections must be >= 1, got {max_connections}")
+        if rate_limit is not None and rate_limit < 0:
+            raise ValueError(f"rate_limit must be >= 0 (0: no limit), got {rate_limit}")
+        if rate_burst is not None and rate_burst < 1:
+            raise ValueError(f"rate_burst must be >= 1, got {rate_burst}")
+        if log_rate < 0:
+            raise ValueError(f"log_rate must be >= 0 (0: no limit), got {log_rate}")
+        self.rate_limit = rate_limit or None
+        self.rate_burst = rate_burst or (max(1.0, rate_limit) if rate_limit else None)
+        self.warnings = LogLimiter(log_rate)
         self.policy = policy
         self.host = host
         self.port = port
@@ -194,15 +289,18 @@ class PolicyServer:
         peer = websocket.remote_address
         logger.info("connection from %s opened", peer)
         prev_total_ms: float | None = None
+        bucket = TokenBucket(self.rate_limit, self.rate_burst) if self.rate_limit else None
         self._open_connections += 1
         try:
             await websocket.send(pack(self.metadata))
             while True:
                 message = await websocket.recv()
+                if bucket is not None and (wait := bucket.delay()) > 0:
+                    await asyncio.sleep(wait)  # over this connection's rate: served when the bucket allows
                 started = time.perf_counter()
                 reply = await self._reply(message)
                 if isinstance(reply, str):
-                    logger.warning("request from %s refused: %s", peer, reply[:300])
+                    self.warnings.warning("request", _client(peer), "request from %s refused: %s", peer, reply[:300])
                     await websocket.send(reply)
                     continue
                 if prev_total_ms is not None:
@@ -223,15 +321,24 @@ class PolicyServer:
         if self._expected_auth is not None:
             given = request.headers.get("Authorization", "").encode("utf-8", "replace")
             if not hmac.compare_digest(given, self._expected_auth):
-                logger.warning("connection from %s refused: missing or wrong API key", connection.remote_address)
+                self.warnings.warning(
+                    "handshake",
+                    _client(connection.remote_address),
+                    "connection from %s refused: missing or wrong API key",
+                    connection.remote_address,
+                )
                 return connection.respond(
                     http.HTTPStatus.UNAUTHORIZED,
                     "missing or wrong API key: send the header 'Authorization: Api-Key <key>' "
                     "(WebsocketClientPolicy(..., api_key=KEY))\n",
                 )
         if self._open_connections >= self.max_connections:
-            logger.warning(
-                "connection from %s refused: %d connections open", connection.remote_address, self._open_connections
+            self.warnings.warning(
+                "handshake",
+                _client(connection.remote_address),
+                "connection from %s refused: %d connections open",
+                connection.remote_address,
+                self._open_connections,
             )
             return connection.respond(
                 http.HTTPStatus.SERVICE_UNAVAILABLE,
@@ -369,6 +476,19 @@ def add_command(sub: argparse._SubParsersAction) -> None:
     serve.add_argument("--warmup", type=int, default=2, help="dummy inferences before serving (default %(default)s)")
     serve.add_argument("--seed", type=int, default=0, help="seed of the action noise stream (default %(default)s)")
     serve.add_argument("--max-connections", type=int, default=32, help="open connections at most (default %(default)s)")
+    serve.add_argument(
+        "--rate-limit",
+        type=float,
+        default=DEFAULT_RATE_LIMIT,
+        help="requests per second per connection; more wait (default %(default)s; 0: no limit)",
+    )
+    serve.add_argument("--rate-burst", type=float, help="requests a connection may send at once (default: a second's)")
+    serve.add_argument(
+        "--log-rate",
+        type=int,
+        default=DEFAULT_LOG_RATE,
+        help="warnings per minute per client address and kind; the rest are counted (default %(default)s; 0: all)",
+    )
     serve.add_argument("--device", help="torch device (default: cuda if available, else cpu)")
     serve.set_defaults(func=_serve_command)
 
@@ -395,6 +515,9 @@ def server_from_args(args: argparse.Namespace) -> PolicyServer:
         warmup_steps=args.warmup,
         seed=args.seed,
         max_connections=args.max_connections,
+        rate_limit=args.rate_limit,
+        rate_burst=args.rate_burst,
+        log_rate=args.log_rate,
     )
 
 
