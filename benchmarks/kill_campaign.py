@@ -157,19 +157,20 @@ def inspect_run(run: Path, reference: Path, tally: Tally, tolerance: float, seen
     tally.partials += len(partials) + (run / "control.incomplete").exists()
 
 
-def first_step_time(run: Path):
-    """A watcher that records when the first step was logged (the end of start-up and data loading)."""
+def watch_for(ready):
+    """A watcher (run in a thread) recording when `ready()` first holds: the end of a phase of the reference run."""
+    import threading
+
     found = {}
 
     def watch(process, started):
-        metrics = run / "metrics.jsonl"
         while process.poll() is None:
-            if metrics.exists() and metrics.read_text().strip():
-                found["first"] = time.perf_counter() - started
+            if ready():
+                found["at"] = time.perf_counter() - started
                 return
             time.sleep(0.05)
 
-    return found, watch
+    return found, lambda p, s: threading.Thread(target=watch, args=(p, s), daemon=True).start()
 
 
 def train_campaign(args, work: Path, log: Log, dataset: Path, cache: Path, rng: random.Random) -> Tally:
@@ -180,15 +181,11 @@ def train_campaign(args, work: Path, log: Log, dataset: Path, cache: Path, rng: 
     common += ["--latent-cache", str(cache / "latents"), "--text-cache", str(cache / "text")]
     common += ["--frame-cache", str(work / "frames"), "--vae", str(work / "vae")]
     reference = work / "train-reference"
-    import threading
-
-    found, watch = first_step_time(reference)
-    code, total = log.run(
-        enfold("train", *common, "--output", str(reference)),
-        watch=lambda p, s: threading.Thread(target=watch, args=(p, s), daemon=True).start(),
-    )
+    metrics = reference / "metrics.jsonl"
+    found, watch = watch_for(lambda: metrics.exists() and metrics.stat().st_size > 0)
+    code, total = log.run(enfold("train", *common, "--output", str(reference)), watch=watch)
     must(code, log, "the uninterrupted training run")
-    startup = found.get("first", total * 0.5)
+    startup = found.get("at", total * 0.5)
     per_step = (total - startup) / args.steps
     print(f"train reference: {total:.1f} s ({startup:.1f} s to the first step, {per_step:.2f} s/step)", flush=True)
     run, seen = work / "train-killed", {}
@@ -258,12 +255,15 @@ def same_dataset(a: Path, b: Path) -> str | None:
     return None
 
 
-def collect_campaign(args, work: Path, log: Log, collect: list[str], reference: Path, wall: float, rng) -> Tally:
+def collect_campaign(args, work: Path, log: Log, collect: list[str], reference: Path, timing, rng) -> Tally:
     tally = Tally("collect")
     started = time.perf_counter()
     output = work / "collect-killed"
-    for _ in range(args.collect_kills):
-        code, _ = log.run(enfold("collect", *collect, "--output", str(output)), kill_after=rng.uniform(0.2, 1.0) * wall)
+    wall, writing = timing  # the reference's wall time, and when it began writing the dataset
+    for number in range(args.collect_kills):
+        # alternately during the rollouts (before the first episode is written) and while the dataset is written
+        delay = rng.uniform(0.3 * writing, writing) if number % 2 else rng.uniform(writing, wall)
+        code, _ = log.run(enfold("collect", *collect, "--output", str(output)), kill_after=delay)
         if code is None:
             tally.kills += 1
         elif code == 2 and LOCKED in log.tail():
@@ -306,13 +306,16 @@ def outcomes(output: Path) -> dict:
     }
 
 
-def eval_campaign(args, work: Path, log: Log, evaluate: list[str], reference: Path, wall: float, rng) -> Tally:
+def eval_campaign(args, work: Path, log: Log, evaluate: list[str], reference: Path, timing, rng) -> Tally:
     tally = Tally("eval")
     started = time.perf_counter()
     output = work / "eval-killed"
+    wall, first = timing  # the reference's wall time, and when its first episode began (its log was opened)
     kept: list[str] = []
     for _ in range(args.eval_kills):
-        code, _ = log.run(enfold("eval", *evaluate, "--output", str(output)), kill_after=rng.uniform(0.3, 1.0) * wall)
+        # a moment among the episodes a rerun still has to run (a rerun starts up, then runs the rest)
+        left = (wall - first) * (1 - len(kept) / args.episodes)
+        code, _ = log.run(enfold("eval", *evaluate, "--output", str(output)), kill_after=first + rng.uniform(0, left))
         tally.kills += code is None
         if code == 2 and LOCKED in log.tail():
             tally.problem("blocked", "a rerun was refused by the killed run's lock")
@@ -368,16 +371,18 @@ def main() -> int:
     temporary = args.workdir is None
     work = Path(args.workdir or tempfile.mkdtemp(prefix="kill-campaign-"))
     work.mkdir(parents=True, exist_ok=True)
+    if any(work.iterdir()) and not temporary:
+        raise SystemExit(f"--workdir {work} is not empty: the campaign needs a fresh directory")
     log = Log(work / "campaign.log")
     began = time.perf_counter()
     try:
         dataset = work / "dataset"
         collect = ["--tasks", "reach-v3", "--demos-per-task", "2", "--max-steps", "150", "--workers", "1"]
-        if not dataset.exists():
-            code, collect_wall = log.run(enfold("collect", *collect, "--output", str(dataset)))
-            must(code, log, "the reference collection")
-        else:
-            collect_wall = 10.0
+        partial = work / "dataset.incomplete"
+        found, watch = watch_for(partial.exists)
+        code, collect_wall = log.run(enfold("collect", *collect, "--output", str(dataset)), watch=watch)
+        must(code, log, "the reference collection")
+        collect_timing = collect_wall, found.get("at", 0.5 * collect_wall)
         vae = work / "vae"  # a VAE of its own (a few steps): the latent cache holds its latents
         if not vae.exists():
             code, _ = log.run(enfold("train-vae", "--dataset", str(dataset), "--output", str(vae), "--image-steps", "2",
@@ -388,10 +393,11 @@ def main() -> int:
                 enfold("cache", "--dataset", str(dataset), "--output", str(work / "cache"), "--vae", str(vae))
             )
             must(code, log, "enfold cache")
+        print(f"collect reference: {collect_wall:.1f} s ({collect_timing[1]:.1f} s to the first write)", flush=True)
         print(f"setup: dataset and caches in {time.perf_counter() - began:.0f} s", flush=True)
         tallies = [train_campaign(args, work, log, dataset, work / "cache", rng)] if args.train_kills else []
         if args.collect_kills:
-            tallies.append(collect_campaign(args, work, log, collect, dataset, collect_wall, rng))
+            tallies.append(collect_campaign(args, work, log, collect, dataset, collect_timing, rng))
         if args.eval_kills:
             evaluate = ["--checkpoint", str(work / "train-reference"), "--tasks", "reach-v3"]
             evaluate += ["--episodes-per-task", str(args.episodes), "--max-steps", "30", "--workers", "0"]
@@ -399,9 +405,12 @@ def main() -> int:
             reference = work / "eval-reference"
             if not (work / "train-reference" / "control").exists():
                 raise SystemExit("the evaluation needs the training reference run (do not pass --train-kills 0)")
-            code, eval_wall = log.run(enfold("eval", *evaluate, "--output", str(reference)))
+            found, watch = watch_for((reference / "episodes.jsonl").exists)
+            code, eval_wall = log.run(enfold("eval", *evaluate, "--output", str(reference)), watch=watch)
             must(code, log, "the uninterrupted evaluation")
-            tallies.append(eval_campaign(args, work, log, evaluate, reference, eval_wall, rng))
+            eval_timing = eval_wall, found.get("at", 0.5 * eval_wall)
+            print(f"eval reference: {eval_wall:.1f} s ({eval_timing[1]:.1f} s to the first episode)", flush=True)
+            tallies.append(eval_campaign(args, work, log, evaluate, reference, eval_timing, rng))
     finally:
         log.file.close()
     print(f"\nkill campaign, seed {args.seed}: {platform.machine()} {platform.system()}, {os.cpu_count()} CPUs, "

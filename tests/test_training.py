@@ -250,3 +250,11 @@ def test_metrics_survive_a_torn_line_and_a_fresh_run_starts_them_afresh(tmp_path
     assert [r["step"] for r in read_metrics(tmp_path)] == [1, 2]
     MetricsLogger(tmp_path).close()  # a fresh run (no checkpoint to resume): a killed attempt's records go
     assert read_metrics(tmp_path) == []
+
+
+def test_fsdp_is_refused_where_accelerate_would_silently_run_ddp(dataset, tmp_path):
+    # accelerate 1.16 turns FSDP on only across GPUs/accelerators: on CPU (one process here; MULTI_CPU under
+    # torchrun, checked by hand) it would drop the plugin without a word and train DDP
+    with pytest.raises(ValueError, match=r"--distributed fsdp: accelerate runs this as NO, not FSDP"):
+        train(_config(dataset, tmp_path / "fsdp", distributed="fsdp"))
+    assert not (tmp_path / "fsdp" / "checkpoints").exists()

@@ -141,11 +141,22 @@ def _accelerator(cfg: TrainConfig):
     elif cfg.distributed != "ddp":
         raise ValueError(f"distributed must be 'ddp' or 'fsdp', got {cfg.distributed!r}")
     # cpu=True lets torchrun/accelerate launch form a gloo process group on machines without CUDA
-    return Accelerator(
+    accelerator = Accelerator(
         kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=False)],
         cpu=not torch.cuda.is_available(),
         **kwargs,
     )
+    if cfg.distributed == "fsdp":
+        from accelerate.utils import DistributedType
+
+        if accelerator.distributed_type != DistributedType.FSDP:
+            # accelerate turns FSDP on only for accelerator backends (its AcceleratorState leaves MULTI_CPU and
+            # single-process runs as they are): the plugin would be dropped without a word and the run be DDP
+            raise ValueError(
+                f"--distributed fsdp: accelerate runs this as {accelerator.distributed_type.value}, not FSDP (it "
+                "shards only across GPUs/accelerators, never on CPU or in one process); use --distributed ddp here"
+            )
+    return accelerator
 
 
 class EpochOrder(torch.utils.data.Sampler[int]):
