@@ -133,6 +133,7 @@ def run_client(client: Client, port: int, deadline: float, limit: int, max_bytes
                         client.answered += 1
                     else:
                         client.errors["unexpected reply"] += 1
+                continue
             else:  # malformed through the openpi client: wrong shapes, dtypes, missing keys
                 obs = observation(rng)
                 broken = [

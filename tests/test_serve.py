@@ -377,7 +377,7 @@ def test_log_limiter_holds_back_and_counts(caplog):
         "refused 2",
         "another client",
         "another kind",
-        "47 more request warnings about 10.0.0.1 were held back in 61 s",
+        "47 more request messages about 10.0.0.1 were held back in 61 s",
         "next minute",
     ]
     memory = LogLimiter(1, clock=clock)

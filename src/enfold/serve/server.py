@@ -30,8 +30,8 @@ it) works against this server unchanged. The protocol:
   requests): a request over it waits, unanswered, until the bucket allows it, so a client that floods one
   connection (well-formed frames or not) is slowed to the limit and nobody else notices; a well-behaved client under
   the limit never waits. Warnings about one client (refused requests, refused handshakes) are logged at most
-  ``--log-rate`` times a minute per client address and kind; what is held back is counted in one line when the
-  minute ends, so a hostile client cannot fill the disk with warnings.
+  ``--log-rate`` times a minute per client address and kind (the connection opened/closed lines too, at INFO); what
+  is held back is counted in one line when the minute ends, so a hostile client cannot fill the disk with its log.
 
 Inference runs on one worker thread, off the event loop, so handshakes, /healthz and error replies stay prompt while
 a chunk is computed; requests from all clients are answered in arrival order. Only the encoder and the action head
@@ -111,9 +111,9 @@ class LogLimiter:
         self.log = log or logger
         self._keys: dict[tuple[str, str], list[float]] = {}  # key -> [window start, logged, held back]
 
-    def warning(self, kind: str, client: str, message: str, *args: Any) -> None:
+    def warning(self, kind: str, client: str, message: str, *args: Any, level: int = logging.WARNING) -> None:
         if self.per_window <= 0:
-            self.log.warning(message, *args)
+            self.log.log(level, message, *args)
             return
         now = self.clock()
         key = (kind, client)
@@ -121,14 +121,14 @@ class LogLimiter:
         if entry is None or now - entry[0] >= self.window_s:
             if entry is not None and entry[2]:
                 self.log.warning(
-                    "%d more %s warnings about %s were held back in %.0f s", entry[2], kind, client, now - entry[0]
+                    "%d more %s messages about %s were held back in %.0f s", entry[2], kind, client, now - entry[0]
                 )
             if len(self._keys) >= self.MAX_KEYS:
                 self._forget(now)
             entry = self._keys[key] = [now, 0, 0]
         if entry[1] < self.per_window:
             entry[1] += 1
-            self.log.warning(message, *args)
+            self.log.log(level, message, *args)
         else:
             entry[2] += 1
 
@@ -137,12 +137,12 @@ class LogLimiter:
         for key, (start, _, held) in list(self._keys.items()):
             if now - start >= self.window_s:
                 if held:
-                    self.log.warning("%d more %s warnings about %s were held back", held, *key)
+                    self.log.warning("%d more %s messages about %s were held back", held, *key)
                 del self._keys[key]
         while len(self._keys) >= self.MAX_KEYS:
             key = min(self._keys, key=lambda k: self._keys[k][0])
             if self._keys[key][2]:
-                self.log.warning("%d more %s warnings about %s were held back", self._keys[key][2], *key)
+                self.log.warning("%d more %s messages about %s were held back", self._keys[key][2], *key)
             del self._keys[key]
 
 
@@ -287,7 +287,7 @@ class PolicyServer:
         from websockets.exceptions import ConnectionClosed
 
         peer = websocket.remote_address
-        logger.info("connection from %s opened", peer)
+        self.warnings.warning("connection", _client(peer), "connection from %s opened", peer, level=logging.INFO)
         prev_total_ms: float | None = None
         bucket = TokenBucket(self.rate_limit, self.rate_burst) if self.rate_limit else None
         self._open_connections += 1
@@ -309,7 +309,9 @@ class PolicyServer:
                 await websocket.send(pack(reply))
                 prev_total_ms = (time.perf_counter() - started) * 1e3
         except ConnectionClosed as closed:
-            logger.info("connection from %s closed (%s)", peer, closed)
+            self.warnings.warning(
+                "connection", _client(peer), "connection from %s closed (%s)", peer, closed, level=logging.INFO
+            )
         finally:
             self._open_connections -= 1
 
