@@ -526,6 +526,9 @@ def server_from_args(args: argparse.Namespace) -> PolicyServer:
 def _serve_command(args: argparse.Namespace) -> int:
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    # websockets' own per-connection INFO lines ("connection open", "connection rejected") are not rate-limited;
+    # the server logs each connection itself, through its log limiter
+    logging.getLogger("websockets").setLevel(logging.WARNING)
     server = server_from_args(args)
 
     def ready(s: PolicyServer) -> None:
