@@ -33,6 +33,7 @@ from ..data.windows import (
     normalizer_from_dataset,
     windows_loader,
 )
+from ..io import write_text_atomic
 from ..models.config import EnfoldConfig, apply_overrides, get_preset
 from ..models.enfold import CONTROL, WEIGHTS_NAME, Enfold, EnfoldBatch, check_checkpoint_format
 from .checkpoint import (
@@ -140,11 +141,22 @@ def _accelerator(cfg: TrainConfig):
     elif cfg.distributed != "ddp":
         raise ValueError(f"distributed must be 'ddp' or 'fsdp', got {cfg.distributed!r}")
     # cpu=True lets torchrun/accelerate launch form a gloo process group on machines without CUDA
-    return Accelerator(
+    accelerator = Accelerator(
         kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=False)],
         cpu=not torch.cuda.is_available(),
         **kwargs,
     )
+    if cfg.distributed == "fsdp":
+        from accelerate.utils import DistributedType
+
+        if accelerator.distributed_type != DistributedType.FSDP:
+            # accelerate turns FSDP on only for accelerator backends (its AcceleratorState leaves MULTI_CPU and
+            # single-process runs as they are): the plugin would be dropped without a word and the run be DDP
+            raise ValueError(
+                f"--distributed fsdp: accelerate runs this as {accelerator.distributed_type.value}, not FSDP (it "
+                "shards only across GPUs/accelerators, never on CPU or in one process); use --distributed ddp here"
+            )
+    return accelerator
 
 
 class EpochOrder(torch.utils.data.Sampler[int]):
@@ -365,8 +377,9 @@ def _prepare(cfg: TrainConfig) -> _Run:
     ddp_model, optimizer = accelerator.prepare(model, optimizer)
     if accelerator.is_main_process:
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "run_config.json").write_text(
-            json.dumps({"train": dataclasses.asdict(cfg), "model": config.to_dict()}, indent=2) + "\n"
+        write_text_atomic(
+            run_dir / "run_config.json",
+            json.dumps({"train": dataclasses.asdict(cfg), "model": config.to_dict()}, indent=2) + "\n",
         )
     return _Run(
         cfg, config, accelerator, run_dir, dataset, normalizer, windows, video_windows, video_per_batch, model,
