@@ -84,5 +84,5 @@ def test_invalid_presets_are_refused():
         tiny.replace(generator=dataclasses.replace(tiny.generator, tap_layers=(9,)))
     with pytest.raises(ValueError, match="unknown preset 'nope'"):
         get_preset("nope")
-    with pytest.raises(ValueError, match=r"config.encoder: unknown keys \['hiden_size'\]"):
+    with pytest.raises(ValueError, match=r"unknown config key 'encoder.hiden_size'; did you mean encoder.hidden_size"):
         EnfoldConfig.from_dict({**tiny.to_dict(), "encoder": {"hiden_size": 3}})

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 
 import pytest
@@ -57,7 +58,8 @@ def test_encoder_weights_of_another_size_are_refused(tiny_config, tmp_path):
     bigger = dataclasses.replace(tiny_config.encoder, hidden_size=96, num_heads=4)
     DINOv3ViTModel(dinov3_config(bigger)).save_pretrained(tmp_path / "dinov3")
     config = tiny_config.replace(encoder=dataclasses.replace(tiny_config.encoder, pretrained=str(tmp_path / "dinov3")))
-    with pytest.raises(ValueError, match=r"encoder weights at .*dinov3 do not fit the preset: hidden_size=96"):
+    fit = r"encoder weights at .*dinov3 do not fit the config: hidden_size=96 \(encoder\.hidden_size = 64\)"
+    with pytest.raises(ValueError, match=fit):
         Enfold(config, components=("encoder", "action_head"))
 
 
@@ -68,7 +70,8 @@ def test_generator_weights_of_another_size_are_refused(tiny_config, tmp_path):
     config = tiny_config.replace(
         generator=dataclasses.replace(tiny_config.generator, pretrained=str(tmp_path / "cosmos"))
     )
-    with pytest.raises(ValueError, match=r"generator weights at .*cosmos do not fit the preset: num_layers=6"):
+    fit = r"generator weights at .*cosmos do not fit the config: num_layers=6 \(generator\.num_layers = 4\)"
+    with pytest.raises(ValueError, match=fit):
         Enfold(config)
 
 
@@ -77,7 +80,7 @@ def test_vae_weights_with_wrong_latent_channels_are_refused(tiny_config, tmp_pat
         base_dim=8, z_dim=4, num_res_blocks=1, latents_mean=[0.0] * 4, latents_std=[1.0] * 4
     ).save_pretrained(tmp_path / "vae")
     config = tiny_config.replace(vae=dataclasses.replace(tiny_config.vae, pretrained=str(tmp_path / "vae")))
-    with pytest.raises(ValueError, match=r"VAE weights at .*vae do not fit the preset: z_dim=4"):
+    with pytest.raises(ValueError, match=r"VAE weights at .*vae do not fit the config: z_dim=4 \(vae\.z_dim = 8\)"):
         Enfold(config)
 
 
@@ -95,3 +98,92 @@ def test_missing_weights_directory(tiny_config, tmp_path):
     config = tiny_config.replace(encoder=dataclasses.replace(tiny_config.encoder, pretrained=str(tmp_path / "nope")))
     with pytest.raises(FileNotFoundError, match=r"has no config\.json"):
         Enfold(config, components=("encoder", "action_head"))
+
+
+# --- through the command line: --encoder-weights, --generator-weights, --vae, --text-encoder, or the config file ----
+
+
+def _tiny_text_model(root, hidden=32, layers=2):
+    """A random BERT of another width with MiniLM's tokenizer, in the transformers layout (save_pretrained)."""
+    from transformers import AutoTokenizer, BertConfig, BertModel
+
+    from enfold.models.text_encoder import resolve_text_source
+
+    torch.manual_seed(3)
+    config = BertConfig(
+        hidden_size=hidden, num_hidden_layers=layers, num_attention_heads=2, intermediate_size=2 * hidden
+    )
+    BertModel(config).save_pretrained(root)
+    AutoTokenizer.from_pretrained(resolve_text_source("minilm")).save_pretrained(root)
+    return root
+
+
+def _weights_flags(root):
+    return [
+        "--encoder-weights", str(root / "dinov3"), "--generator-weights", str(root / "cosmos"),
+        "--vae", str(root / "wan_vae"), "--text-encoder", str(root / "text"),
+    ]  # fmt: skip
+
+
+def test_train_loads_every_pretrained_component_from_the_command_line(tiny_config, tmp_path):
+    from safetensors.torch import load_file
+
+    from conftest import write_synthetic_dataset
+    from enfold.cli import main
+    from enfold.policy import ControlPolicy
+
+    text = dataclasses.replace(tiny_config.text, pooled_dim=32, token_dim=32)  # the width of the text model below
+    dino, cosmos, vae = _save_tiny_weights(tiny_config.replace(text=text), tmp_path)
+    _tiny_text_model(tmp_path / "text")
+    write_synthetic_dataset(tmp_path / "data", lengths=(20, 20))
+    run = tmp_path / "run"
+    argv = ["train", "--dataset", str(tmp_path / "data"), "--output", str(run), "--steps", "1", "--batch-size", "2"]
+    argv += ["--learning-rate", "1e-12", "--weight-decay", "0", "--warmup-steps", "1", *_weights_flags(tmp_path)]
+    argv += ["--set", "text.pooled_dim=32", "--set", "text.token_dim=32"]
+    assert main(argv) == 0
+    model = json.loads((run / "run_config.json").read_text())["model"]
+    assert model["encoder"]["pretrained"] == str(tmp_path / "dinov3")
+    assert model["text"] == {**model["text"], "source": str(tmp_path / "text"), "pooled_dim": 32}
+    weights = load_file(run / "checkpoints" / "step-000001" / "model.safetensors")
+    for prefix, theirs, atol in (
+        ("encoder.vit.", dino, 1e-6),
+        ("generator.transformer.", cosmos, 1e-6),
+        ("vae.model.", vae, 0),
+    ):
+        for key, value in theirs.state_dict().items():
+            torch.testing.assert_close(weights[prefix + key], value, atol=atol, rtol=0, msg=prefix + key)
+    # the control export reads instructions with that text model (its source is in the config, its weights are not)
+    policy = ControlPolicy.load(run / "control")
+    assert policy.model.text_encoder.encoder.model.config.hidden_size == 32
+
+
+def test_pretrained_paths_in_a_config_file(tiny_config, tmp_path, capsys):
+    from conftest import write_synthetic_dataset
+    from enfold.cli import main
+
+    _save_tiny_weights(tiny_config, tmp_path)
+    write_synthetic_dataset(tmp_path / "data", lengths=(20,))
+    path = tmp_path / "config.json"
+    _with_paths(tiny_config, tmp_path).save(path)
+    base = ["train", "--dataset", str(tmp_path / "data"), "--steps", "1", "--batch-size", "2"]
+    assert main([*base, "--config", str(path), "--output", str(tmp_path / "ok")]) == 0
+    capsys.readouterr()
+    # each mismatch: exit 2, one line naming the file and the config field
+    deeper = dataclasses.replace(tiny_config.encoder, num_layers=6, num_heads=2, patch_size=16)
+    DINOv3ViTModel(dinov3_config(deeper)).save_pretrained(tmp_path / "other_dinov3")
+    _tiny_text_model(tmp_path / "text")
+    cases = [
+        (["--encoder-weights", str(tmp_path / "other_dinov3")], "num_hidden_layers=6 (encoder.num_layers = 4)"),
+        (["--encoder-weights", str(tmp_path / "other_dinov3")], "num_attention_heads=2 (encoder.num_heads = 4)"),
+        (["--encoder-weights", str(tmp_path / "other_dinov3")], "patch_size=16 (encoder.patch_size = 8)"),
+        (["--set", "encoder.num_layers=3"], "encoder layer 3 outside 0..2 (encoder.tap_layers [0, 1, 2, 3], beyond"),
+        (["--set", "generator.num_heads=4"], "num_attention_heads=2 (generator.num_heads = 4)"),
+        (["--vae", str(tmp_path / "dinov3")], "VAE weights at"),
+        (["--text-encoder", str(tmp_path / "text")], "text.pooled_dim: the model gives 32, the config has 384"),
+        (["--generator-weights", str(tmp_path / "absent")], "has no config.json"),
+    ]
+    for i, (extra, expected) in enumerate(cases):
+        assert main([*base, "--config", str(path), "--output", str(tmp_path / f"r{i}"), *extra]) == 2, extra
+        err = capsys.readouterr().err  # (transformers' own loading bar may come first)
+        last = err.strip().splitlines()[-1]
+        assert last.startswith("enfold train: error: ") and expected in last and "Traceback" not in err, (extra, err)

@@ -7,14 +7,20 @@ import json
 import sys
 import time
 
-from .models.config import PRESETS, apply_overrides, get_preset
+from .models.config import PRESETS, get_preset, resolve_config
 
 
 def _info(args: argparse.Namespace) -> int:
     from .models.summary import format_counts, parameter_counts
 
-    for name in args.preset:
-        config = get_preset(name)
+    if args.config and args.preset:
+        raise ValueError("give --preset or --config, not both")
+    if args.config:
+        configs = [(args.config, resolve_config(None, args.config, args.set or ()))]
+    else:
+        names = args.preset or list(PRESETS)
+        configs = [(name, resolve_config(name, None, args.set or ())) for name in names]
+    for name, config in configs:
         counts = parameter_counts(config)
         if args.json:
             print(json.dumps({"preset": name, "parameters": counts}))
@@ -29,6 +35,36 @@ def _presets(args: argparse.Namespace) -> int:
     else:
         for name in PRESETS:
             print(name)
+    return 0
+
+
+def _config_init(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .data.dataset_config import config_for_dataset
+    from .data.lerobot import LeRobotDataset
+
+    output = Path(args.output)
+    if output.exists() and not args.force:
+        raise FileExistsError(f"{output} already exists; pass --force to overwrite it")
+    dataset = LeRobotDataset(args.dataset)
+    preset = resolve_config(args.preset, None, ())
+    config = config_for_dataset(
+        dataset, preset, cameras=args.cameras, state_key=args.state_key, action_key=args.action_key, name=args.name
+    )
+    from .models.config import apply_overrides
+
+    config = apply_overrides(config, args.set or ())
+    output.parent.mkdir(parents=True, exist_ok=True)
+    config.save(output)
+    views = ", ".join(f"{config.data.image_key(v.name)} -> view {v.name!r} {v.height}x{v.width}" for v in config.views)
+    data = config.data
+    print(
+        f"wrote {output}: {views} (frames {data.image_fit}ped to the view's aspect, then scaled); state "
+        f"{data.state_key!r} ({config.action_head.state_dim}), action {data.action_key!r} "
+        f"({config.action_head.action_dim}), {data.fps} fps, instruction {data.instruction!r}; "
+        f"train with --config {output}"
+    )
     return 0
 
 
@@ -120,14 +156,10 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _cache(args: argparse.Namespace) -> int:
-    import dataclasses
-
     from .data.lerobot import LeRobotDataset
     from .train.caches import build_caches
 
-    config = apply_overrides(get_preset(args.preset), args.set or ())
-    if args.vae:
-        config = config.replace(vae=dataclasses.replace(config.vae, pretrained=args.vae))
+    config = resolve_config(args.preset, args.config, args.set or (), vae=args.vae, text_encoder=args.text_encoder)
     latents, text = build_caches(LeRobotDataset(args.dataset), config, args.output, batch_size=args.batch_size)
     print(f"latent cache {latents}; text cache {text}; train with --latent-cache {latents} --text-cache {text}")
     return 0
@@ -138,7 +170,7 @@ def _train_vae(args: argparse.Namespace) -> int:
 
     options = ("image_steps", "steps", "image_batch_size", "batch_size", "learning_rate", "kl_weight")
     given = {k: getattr(args, k) for k in options if getattr(args, k) is not None}  # else train_vae's defaults
-    config = apply_overrides(get_preset(args.preset), args.set or ())
+    config = resolve_config(args.preset, args.config, args.set or ())
     report = train_vae(args.dataset, args.output, preset=config, seed=args.seed, num_workers=args.num_workers, **given)
     print(
         f"wrote {report.output}: PSNR {report.psnr_before:.1f} -> {report.psnr_after:.1f} dB on {report.eval_clips} "
@@ -173,9 +205,31 @@ def _add_set(parser: argparse.ArgumentParser) -> None:
         "--set",
         action="append",
         metavar="KEY=VALUE",
-        help="change one field of the preset, e.g. --set encoder.stem=conv --set action_head.num_layers=4 "
-        "(JSON values; repeatable)",
+        help="change one field of the preset or config file, e.g. --set encoder.stem=conv --set "
+        "action_head.num_layers=4 (JSON values; repeatable)",
     )
+
+
+def _add_model_source(parser: argparse.ArgumentParser) -> None:
+    """--preset NAME or --config FILE (default: the tiny preset), then --set."""
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument("--preset", choices=list(PRESETS), help="a named preset (default tiny)")
+    source.add_argument("--config", metavar="FILE", help="a config file (enfold config init; enfold presets NAME)")
+    _add_set(parser)
+
+
+WEIGHT_FLAGS = {
+    "encoder_weights": "a DINOv3ViTModel directory (transformers save_pretrained) for the encoder (encoder.pretrained)",
+    "generator_weights": "a CosmosTransformer3DModel directory (diffusers; or a pipeline holding transformer/) for "
+    "the generator (generator.pretrained)",
+    "vae": "an AutoencoderKLWan directory (diffusers; or a pipeline holding vae/) for the frozen VAE (vae.pretrained)",
+    "text_encoder": "a transformers or sentence-transformers text model directory (text.source)",
+}
+
+
+def _add_weights(parser: argparse.ArgumentParser, *names: str) -> None:
+    for name in names:
+        parser.add_argument("--" + name.replace("_", "-"), metavar="DIR", help=WEIGHT_FLAGS[name])
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -183,9 +237,31 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     info = sub.add_parser("info", help="parameter counts per component (built on the meta device, no weights)")
-    info.add_argument("--preset", nargs="+", default=list(PRESETS), choices=list(PRESETS))
+    info.add_argument("--preset", nargs="+", choices=list(PRESETS), help="presets to count (default: all)")
+    info.add_argument("--config", metavar="FILE", help="a config file instead (enfold config init)")
     info.add_argument("--json", action="store_true", help="one JSON line per preset")
+    _add_set(info)
     info.set_defaults(func=_info)
+
+    config = sub.add_parser("config", help="write a config file for a LeRobot dataset (then --config FILE)")
+    config_sub = config.add_subparsers(dest="config_command", required=True)
+    init = config_sub.add_parser(
+        "init",
+        help="a full config from a preset and a dataset: one view per camera, its state/action keys and sizes, fps, "
+        "the instruction of a one-task dataset",
+    )
+    init.add_argument("--dataset", required=True, help="a LeRobot v3.0 dataset directory")
+    init.add_argument("--preset", default="tiny", choices=list(PRESETS), help="sizes and recipe (default tiny)")
+    init.add_argument("--output", required=True, help="the config file (JSON) to write")
+    init.add_argument(
+        "--cameras", nargs="+", metavar="KEY", help="camera features to use, in canvas order (default all)"
+    )
+    init.add_argument("--state-key", help="the state feature (default: observation.state, state, ...)")
+    init.add_argument("--action-key", help="the action feature (default: action, actions)")
+    init.add_argument("--name", help="the config's name (default PRESET-DATASETDIR)")
+    init.add_argument("--force", action="store_true", help="overwrite an existing file")
+    _add_set(init)
+    init.set_defaults(func=_config_init)
 
     convert = sub.add_parser("convert", help="convert demonstrations to a LeRobot v3.0 dataset")
     convert.add_argument("format", choices=list(CONVERT_OPTIONS))
@@ -245,7 +321,6 @@ def build_parser() -> argparse.ArgumentParser:
     collect.set_defaults(func=_collect)
 
     train = sub.add_parser("train", help="train Enfold on a LeRobot dataset (accelerate launch / torchrun for many)")
-    train.add_argument("--preset", default="tiny", choices=list(PRESETS))
     train.add_argument("--dataset", required=True)
     train.add_argument("--output", required=True, help="the run directory")
     train.add_argument("--stage", default="joint", choices=["joint", "generator-warmup"])
@@ -268,7 +343,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--precision", choices=["auto", "bf16", "fp32"])
     train.add_argument("--gradient-checkpointing", action="store_true", default=None)
     train.add_argument("--ema-decay", type=float)
-    train.add_argument("--vae", help="a VAE directory (diffusers AutoencoderKLWan) to use instead of the preset's")
+    _add_weights(train, "encoder_weights", "generator_weights", "vae", "text_encoder")
     train.add_argument("--init-from", help="an Enfold checkpoint to start the generator and VAE from")
     train.add_argument("--latent-cache", help="a latent cache directory (enfold cache)")
     train.add_argument("--text-cache", help="a directory for instruction embeddings")
@@ -294,20 +369,18 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--resume", action="store_true", default=None)
     train.add_argument("--stop-after", type=int, help="end this invocation after N steps (continue with --resume)")
     train.add_argument("--wandb-project", help="log to Weights & Biases (off unless given)")
-    _add_set(train)
+    _add_model_source(train)
     train.set_defaults(func=_train)
 
     cache = sub.add_parser("cache", help="precompute the frozen VAE's clip latents and the instruction embeddings")
-    cache.add_argument("--preset", default="tiny", choices=list(PRESETS))
     cache.add_argument("--dataset", required=True)
     cache.add_argument("--output", required=True, help="cache directory (latents/ and text/ inside)")
-    cache.add_argument("--vae", help="the VAE directory training will use; default: the preset's")
+    _add_weights(cache, "vae", "text_encoder")
     cache.add_argument("--batch-size", type=int, default=16)
-    _add_set(cache)
+    _add_model_source(cache)
     cache.set_defaults(func=_cache)
 
     vae = sub.add_parser("train-vae", help="train the preset's video VAE on a dataset (for presets without one)")
-    vae.add_argument("--preset", default="tiny", choices=list(PRESETS))
     vae.add_argument("--dataset", required=True)
     vae.add_argument("--output", required=True, help="the VAE directory to create (diffusers format)")
     vae.add_argument("--image-steps", type=int, help="steps on single frames")
@@ -318,7 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
     vae.add_argument("--kl-weight", type=float)
     vae.add_argument("--seed", type=int, default=0)
     vae.add_argument("--num-workers", type=int, default=0)
-    _add_set(vae)
+    _add_model_source(vae)
     vae.set_defaults(func=_train_vae)
 
     plot = sub.add_parser("plot-run", help="draw a run's loss curves to PNG")

@@ -165,6 +165,8 @@ class ControlPolicy:
                 raise ValueError(f"view {name!r} must have shape {want}, got {image.shape}")
             views[name] = np.ascontiguousarray(image if batched else image[None])
         instruction = observation.get("instruction")
+        if instruction is None:  # a one-task dataset's config names its task (None: the model asks for one)
+            instruction = self.config.data.instruction
         if instruction is not None and not isinstance(instruction, (str, list, tuple)):
             raise TypeError(f"observation['instruction'] must be a string, got {type(instruction).__name__}")
         if isinstance(instruction, (list, tuple)):

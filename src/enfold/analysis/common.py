@@ -13,9 +13,10 @@ import torch
 from safetensors import safe_open
 
 from ..data.lerobot import DatasetError, LeRobotDataset
-from ..data.windows import resize_frames, window_indices
+from ..data.windows import window_indices
 from ..models.config import EnfoldConfig
 from ..models.enfold import CONFIG_NAME, WEIGHTS_NAME, Enfold, compose_canvas
+from ..processor import fit_frames
 
 NEUTRAL_PROMPT = "A robot arm operating on a tabletop."  # Appendix C: no task identity in the language
 ILLUMINATION = {"orig": 1.0, "dark": 1.45, "bright": 0.70}  # x, x^1.45, x^0.70, clipped to [0, 1]
@@ -172,7 +173,8 @@ def read_clip(dataset: LeRobotDataset, config: EnfoldConfig, episode_index: int,
         key = config.data.image_key(view.name)
         if key not in dataset.features:
             raise DatasetError(f"{dataset.root}: preset {config.name!r} reads camera {key!r} that the dataset lacks")
-        clip = resize_frames(dataset.camera_frames(key, episode_index, frames), view.height, view.width)
+        decoded = dataset.camera_frames(key, episode_index, frames)
+        clip = fit_frames(decoded, view.height, view.width, config.data.image_fit)
         views[view.name] = torch.from_numpy(np.ascontiguousarray(clip)).permute(0, 3, 1, 2).float() / 255.0
     return compose_canvas(views, config.views)
 

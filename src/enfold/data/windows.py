@@ -22,10 +22,10 @@ from typing import Protocol
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from ..models.config import EnfoldConfig
 from ..models.enfold import EnfoldBatch
+from ..processor import fit_frames
 from .lerobot import DatasetError, LeRobotDataset
 from .stats import Normalizer
 
@@ -58,7 +58,7 @@ def check_dataset_fits(dataset: LeRobotDataset, config: EnfoldConfig, labelled: 
     missing = [k for k in needed if k not in dataset.features]
     if missing:
         raise DatasetError(
-            f"{dataset.root}: preset {config.name!r} needs features {missing} that the dataset lacks "
+            f"{dataset.root}: config {config.name!r} needs features {missing} that the dataset lacks "
             f"(it has {sorted(k for k in dataset.features if k not in ('index', 'timestamp'))})"
         )
     for key, dim in needed.items():
@@ -69,6 +69,11 @@ def check_dataset_fits(dataset: LeRobotDataset, config: EnfoldConfig, labelled: 
             )
         if dim is None and feature["dtype"] not in ("video", "image"):
             raise DatasetError(f"{dataset.root}: feature {key!r} is {feature['dtype']!r}, not a camera")
+    if data.fps is not None and dataset.fps != data.fps:
+        raise DatasetError(
+            f"{dataset.root}: {dataset.fps} fps; config {config.name!r} is for data.fps {data.fps} (its horizons and "
+            "strides count frames): write a config for this dataset (enfold config init) or set data.fps"
+        )
     if dataset.num_frames == 0:
         raise DatasetError(f"{dataset.root}: the dataset has no frames")
 
@@ -85,12 +90,8 @@ def normalizer_from_dataset(dataset: LeRobotDataset, config: EnfoldConfig) -> No
 
 
 def resize_frames(frames: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(K, h, w, 3) uint8 -> (K, height, width, 3) uint8, antialiased bilinear; a no-op at the right size."""
-    if frames.shape[1:3] == (height, width):
-        return frames
-    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float()
-    x = F.interpolate(x, size=(height, width), mode="bilinear", antialias=True, align_corners=False)
-    return x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
+    """(K, h, w, 3) uint8 -> (K, height, width, 3) uint8, antialiased bilinear (`enfold.processor.fit_frames`)."""
+    return fit_frames(frames, height, width, "resize")
 
 
 class FrameCache:
@@ -103,21 +104,23 @@ class FrameCache:
         fingerprint = dataset_fingerprint(dataset)
         for view in config.views:
             key = config.data.image_key(view.name)
-            path = self.dir / f"{key}-{view.height}x{view.width}-{fingerprint}.u8"
+            fit = config.data.image_fit
+            name = f"{key}-{view.height}x{view.width}{'' if fit == 'resize' else '-' + fit}-{fingerprint}.u8"
+            path = self.dir / name
             shape = (dataset.num_frames, view.height, view.width, 3)
             if not path.exists():
-                self._build(dataset, key, view.height, view.width, path, shape)
+                self._build(dataset, key, view.height, view.width, fit, path, shape)
             self.arrays[key] = np.memmap(path, dtype=np.uint8, mode="r", shape=shape)
 
     @staticmethod
-    def _build(dataset: LeRobotDataset, key: str, height: int, width: int, path: Path, shape: tuple) -> None:
+    def _build(dataset: LeRobotDataset, key: str, height: int, width: int, fit: str, path: Path, shape: tuple) -> None:
         from tqdm.auto import tqdm
 
         tmp = path.with_suffix(".tmp")
         array = np.memmap(tmp, dtype=np.uint8, mode="w+", shape=shape)
         for episode in tqdm(dataset.episodes, desc=f"caching {key}", unit="episode", leave=False):
             frames = dataset.camera_frames(key, episode.index, range(episode.length))
-            array[episode.start : episode.start + episode.length] = resize_frames(frames, height, width)
+            array[episode.start : episode.start + episode.length] = fit_frames(frames, height, width, fit)
         array.flush()
         del array
         tmp.rename(path)
@@ -189,7 +192,8 @@ class EnfoldWindows(torch.utils.data.Dataset):
             if self.frame_cache is not None:
                 clip = self.frame_cache.frames(key, episode.start + frames)
             else:
-                clip = resize_frames(ds.camera_frames(key, episode.index, frames), view.height, view.width)
+                decoded = ds.camera_frames(key, episode.index, frames)
+                clip = fit_frames(decoded, view.height, view.width, cfg.data.image_fit)
             clip = torch.from_numpy(np.ascontiguousarray(clip)).permute(0, 3, 1, 2)  # (len(frames), 3, H, W) uint8
             views[view.name], video[view.name] = clip[0], clip
         if self.latent_cache is not None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
+import re
 import types
 import typing
 from collections.abc import Iterable
@@ -153,11 +154,17 @@ class DataConfig:
     action_key: str = "action"
     image_key_prefix: str = "observation.images."  # view `v` reads the feature image_key_prefix + v
     normalization: str = "mean_std"  # or "quantile" (q01/q99 to [-1, 1])
+    # how a camera frame of another size becomes its view (enfold.processor.fit_frames): "resize" scales it to the
+    # view's size whatever its aspect; "crop" first cuts the centre to the view's aspect ratio, then scales
+    image_fit: str = "resize"
+    fps: int | None = None  # the dataset's frame rate (horizons and strides count frames); None: not checked
+    instruction: str | None = None  # what an observation without an instruction is told (a one-task dataset's task)
 
     def image_key(self, view: str) -> str:
         return self.image_key_prefix + view
 
 
+IMAGE_FITS = ("resize", "crop")
 VARIANTS = ("multi-level", "single-level", "future-pixels", "action-only", "video-only")
 
 
@@ -294,21 +301,33 @@ class EnfoldConfig:
 
 
 def _from_dict(cls: type, data: Any, where: str) -> Any:
+    """`cls` from its JSON form; every leaf is checked against its field's type (`_typed`), and an unknown key is an
+    error naming the nearest known ones."""
     if not isinstance(data, dict):
         raise ValueError(f"{where}: expected an object, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    hints = get_type_hints(cls)
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ValueError(f"{where}: unknown keys {unknown}")
+        prefix = where.partition(".")[2]
+        prefix = re.sub(r"\[\d+\]", "", prefix)
+        known = [f"{prefix}.{k}" if prefix else k for k in fields]
+        wrong = [f"{prefix}.{k}" if prefix else k for k in unknown]
+        near = sorted({n for k in wrong for n in difflib.get_close_matches(k, known, n=3, cutoff=0.5)})
+        hint = f"; did you mean {', '.join(near)}?" if near else f"; known keys here: {', '.join(known)}"
+        raise ValueError(f"unknown config key{'s' * (len(wrong) > 1)} {', '.join(map(repr, wrong))}{hint}")
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
         kind = _NESTED.get((cls.__name__, name))
+        key = f"{where}.{name}".partition(".")[2]
         if kind is ViewLayout:
+            if not isinstance(value, (list, tuple)):
+                raise ValueError(f"config key {key!r} takes a list of views, got {value!r}")
             kwargs[name] = tuple(_from_dict(ViewLayout, v, f"{where}.{name}[{i}]") for i, v in enumerate(value))
         elif kind is not None:
             kwargs[name] = _from_dict(kind, value, f"{where}.{name}")
         else:
-            kwargs[name] = tuple(value) if isinstance(value, list) else value
+            kwargs[name] = _typed(value, hints[name], key)
     return cls(**kwargs)
 
 
@@ -352,12 +371,19 @@ def _validate(config: EnfoldConfig) -> None:
             )
         if enc.pretrained:
             raise ValueError(f"{name}: a pretrained DINOv3 keeps its own patch embedding (encoder.stem 'patch')")
-    for layer in (*enc.tap_layers, enc.text_insert_layer):
-        if not 0 <= layer < enc.num_layers:
-            raise ValueError(f"{name}: encoder layer {layer} outside 0..{enc.num_layers - 1}")
+    for field_name, layers in (("tap_layers", enc.tap_layers), ("text_insert_layer", (enc.text_insert_layer,))):
+        for layer in layers:
+            if not 0 <= layer < enc.num_layers:
+                raise ValueError(
+                    f"{name}: encoder layer {layer} outside 0..{enc.num_layers - 1} (encoder.{field_name} "
+                    f"{list(layers) if len(layers) > 1 else layer}, beyond encoder.num_layers {enc.num_layers})"
+                )
     for layer in config.generator.tap_layers:
         if not 0 <= layer < config.generator.num_layers:
-            raise ValueError(f"{name}: generator tap {layer} outside 0..{config.generator.num_layers - 1}")
+            raise ValueError(
+                f"{name}: generator tap {layer} outside 0..{config.generator.num_layers - 1} (generator.tap_layers "
+                f"{list(config.generator.tap_layers)}, beyond generator.num_layers {config.generator.num_layers})"
+            )
     t = config.temporal
     if t.video_future_frames % t.video_stride:
         raise ValueError(
@@ -375,6 +401,10 @@ def _validate(config: EnfoldConfig) -> None:
             raise ValueError(f"{name}: teacher block {layer} outside 0..{config.generator.num_layers - 1}")
     if config.data.normalization not in ("mean_std", "quantile"):
         raise ValueError(f"{name}: data.normalization must be 'mean_std' or 'quantile'")
+    if config.data.image_fit not in IMAGE_FITS:
+        raise ValueError(f"{name}: data.image_fit must be one of {IMAGE_FITS}, got {config.data.image_fit!r}")
+    if config.data.fps is not None and config.data.fps <= 0:
+        raise ValueError(f"{name}: data.fps must be positive, got {config.data.fps}")
     k, step = config.action_head.z_merge, p * config.action_head.z_merge
     if k < 1 or any(v.height % step or v.width % step or v.top % step or v.left % step for v in config.views):
         raise ValueError(
@@ -539,7 +569,7 @@ def _typed(value: Any, hint: Any, key: str) -> Any:
             return float(value)
         if option is str and isinstance(value, str):
             return value
-        if typing.get_origin(option) is tuple and isinstance(value, list):
+        if typing.get_origin(option) is tuple and isinstance(value, (list, tuple)):
             item = typing.get_args(option)[0]
             return tuple(_typed(v, item, key) for v in value)
     raise ValueError(f"config key {key!r} takes {_type_name(hint)}, got {value!r}")
@@ -559,6 +589,34 @@ def _dotted_keys(cls: type, prefix: str = "") -> list[str]:
         else:
             keys.append(prefix + f.name)
     return keys
+
+
+def resolve_config(
+    preset: str | None = None,
+    config_file: str | Path | None = None,
+    overrides: Iterable[str] = (),
+    *,
+    encoder_weights: str | None = None,
+    generator_weights: str | None = None,
+    vae: str | None = None,
+    text_encoder: str | None = None,
+) -> EnfoldConfig:
+    """The config a command runs with: a config file (`enfold config init`) or a named preset (default "tiny"), then
+    the pretrained-weights flags (encoder.pretrained, generator.pretrained, vae.pretrained, text.source), then the
+    `dotted.key=value` overrides."""
+    if preset is not None and config_file is not None:
+        raise ValueError("give --preset or --config, not both (a config file already holds a whole model)")
+    config = EnfoldConfig.load(config_file) if config_file is not None else get_preset(preset or "tiny")
+    weights = {
+        "encoder": ("pretrained", encoder_weights),
+        "generator": ("pretrained", generator_weights),
+        "vae": ("pretrained", vae),
+        "text": ("source", text_encoder),
+    }
+    for section, (field_name, path) in weights.items():
+        if path is not None:
+            config = config.replace(**{section: dataclasses.replace(getattr(config, section), **{field_name: path})})
+    return apply_overrides(config, overrides)
 
 
 def get_preset(name: str) -> EnfoldConfig:

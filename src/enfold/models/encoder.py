@@ -61,7 +61,10 @@ def dinov3_config(config: EncoderConfig) -> DINOv3ViTConfig:
 
 def load_dinov3(path: str | Path, config: EncoderConfig) -> DINOv3ViTModel:
     expected = {hf: getattr(config, ours) for hf, ours in _CHECKED_FIELDS.items()}
-    return load_checked(DINOv3ViTModel, path, what="encoder", expected=expected, attn_implementation="sdpa")
+    fields = {hf: f"encoder.{ours}" for hf, ours in _CHECKED_FIELDS.items()}
+    return load_checked(
+        DINOv3ViTModel, path, what="encoder", expected=expected, fields=fields, attn_implementation="sdpa"
+    )
 
 
 class ConvStem(nn.Sequential):

@@ -64,9 +64,30 @@ _CHECKED_FIELDS = (
 )
 
 
+# the Enfold config field each checked key comes from
+_FIELD_NAMES = {
+    "in_channels": "vae.z_dim + 1",
+    "out_channels": "vae.z_dim",
+    "num_attention_heads": "generator.num_heads",
+    "attention_head_dim": "generator.head_dim",
+    "num_layers": "generator.num_layers",
+    "text_embed_dim": "generator.text_embed_dim",
+    "patch_size": "generator.patch_size",
+    "use_crossattn_projection": "Cosmos-Predict 2.5's text projection",
+    "crossattn_proj_in_channels": "text.token_dim",
+}
+
+
 def load_cosmos(path: str | Path, kwargs: dict) -> CosmosTransformer3DModel:
     expected = {k: kwargs[k] for k in _CHECKED_FIELDS}
-    return load_checked(CosmosTransformer3DModel, path, what="generator", expected=expected, subfolder="transformer")
+    return load_checked(
+        CosmosTransformer3DModel,
+        path,
+        what="generator",
+        expected=expected,
+        subfolder="transformer",
+        fields=_FIELD_NAMES,
+    )
 
 
 def latent_padding_mask(

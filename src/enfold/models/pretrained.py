@@ -15,12 +15,16 @@ def load_checked(
     what: str,
     expected: Mapping[str, Any],
     subfolder: str | None = None,
+    fields: Mapping[str, str] | None = None,
     **load_kwargs: Any,
 ) -> Any:
     """`model_class.from_pretrained(path)` once the directory's config.json agrees with `expected`.
 
-    `subfolder` is where the component sits inside a pipeline directory (e.g. "transformer", "vae").
+    `subfolder` is where the component sits inside a pipeline directory (e.g. "transformer", "vae"); `fields` names
+    the Enfold config field behind each checked key (e.g. "num_hidden_layers" -> "encoder.num_layers"), so that an
+    error says which field of the config to change.
     """
+    fields = fields or {}
     path = Path(path).expanduser()
     if subfolder and (path / subfolder / "config.json").is_file():
         path = path / subfolder
@@ -33,9 +37,13 @@ def load_checked(
         found = json.loads(config_file.read_text())
     except json.JSONDecodeError as err:
         raise ValueError(f"{what} weights: {config_file} is not valid JSON ({err})") from err
-    wrong = [f"{k}={found.get(k)!r} (preset {v!r})" for k, v in expected.items() if _plain(found.get(k)) != _plain(v)]
+    wrong = [
+        f"{k}={found.get(k)!r} ({fields.get(k, 'the config')} = {_plain(v)!r})"
+        for k, v in expected.items()
+        if _plain(found.get(k)) != _plain(v)
+    ]
     if wrong:
-        raise ValueError(f"{what} weights at {path} do not fit the preset: " + ", ".join(wrong))
+        raise ValueError(f"{what} weights at {path} do not fit the config: " + ", ".join(wrong))
     try:
         return model_class.from_pretrained(path, **load_kwargs)
     except (RuntimeError, ValueError, OSError) as err:

@@ -55,7 +55,7 @@ class HFTextEncoder:
         from transformers import AutoModel, AutoTokenizer
 
         self.config = config
-        path = resolve_text_source(config.source)
+        path = check_text_source(config)
         self.identity = f"{config.source}|{config.token_layers}|{config.max_length}"
         self.tokenizer = AutoTokenizer.from_pretrained(path)
         self.model = AutoModel.from_pretrained(path).to(device).eval().requires_grad_(False)
@@ -88,6 +88,39 @@ class HFTextEncoder:
         pooled = (last * weights).sum(1) / weights.sum(1).clamp(min=1.0)
         tokens = torch.cat(out.hidden_states[1:], dim=-1) if self.config.token_layers == "all" else last
         return TextFeatures(pooled.float(), tokens.float(), mask)
+
+
+def check_text_source(config: TextConfig) -> Path:
+    """The text model's directory, once its config.json agrees with `config` (pooled_dim: its hidden size; token_dim:
+    that, or times its layers for token_layers "all"); read before any weights are loaded."""
+    import json
+
+    path = resolve_text_source(config.source)
+    file = path / "config.json"
+    if not file.is_file():
+        raise FileNotFoundError(
+            f"text encoder weights: {path} has no config.json (expected a transformers or sentence-transformers model)"
+        )
+    try:
+        found = json.loads(file.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"text encoder weights: {file} is not valid JSON ({err})") from err
+    found = found.get("text_config") or found
+    hidden, layers = found.get("hidden_size"), found.get("num_hidden_layers")
+    if not isinstance(hidden, int) or not isinstance(layers, int):
+        return path  # another layout: the check after loading (HFTextEncoder) still applies
+    token_dim = hidden * layers if config.token_layers == "all" else hidden
+    wrong = [
+        f"{name}: the model gives {got}, the config has {want}"
+        for name, got, want in (
+            ("text.pooled_dim", hidden, config.pooled_dim),
+            ("text.token_dim", token_dim, config.token_dim),
+        )
+        if got != want
+    ]
+    if wrong:
+        raise ValueError(f"text encoder weights at {path} do not fit the config: " + "; ".join(wrong))
+    return path
 
 
 def resolve_text_source(source: str) -> Path:

@@ -38,7 +38,14 @@ def load_wan_vae(path: str | Path, config: VAEConfig) -> AutoencoderKLWan:
         "temperal_downsample": list(config.temporal_downsample),
     }
     return with_single_frame_convolutions(
-        load_checked(AutoencoderKLWan, path, what="VAE", expected=expected, subfolder="vae")
+        load_checked(
+            AutoencoderKLWan,
+            path,
+            what="VAE",
+            expected=expected,
+            subfolder="vae",
+            fields={"temperal_downsample": "vae.temporal_downsample", **{k: f"vae.{k}" for k in expected}},
+        )
     )
 
 

@@ -36,13 +36,13 @@ from ..data.windows import (
     ForkSafeDataLoader,
     check_dataset_fits,
     dataset_fingerprint,
-    resize_frames,
     window_indices,
 )
 from ..models.config import EnfoldConfig
 from ..models.enfold import compose_canvas
 from ..models.text_encoder import CachedTextEncoder, HFTextEncoder, build_text_encoder
 from ..models.vae import VideoVAE
+from ..processor import fit_frames
 
 LATENT_CACHE_FORMAT = "enfold-latent-cache-1"
 MANIFEST_NAME = "manifest.json"
@@ -85,6 +85,7 @@ def clip_geometry(config: EnfoldConfig) -> dict[str, Any]:
         "video_future_frames": config.temporal.video_future_frames,
         "video_stride": config.temporal.video_stride,
         "image_key_prefix": config.data.image_key_prefix,
+        **({} if config.data.image_fit == "resize" else {"image_fit": config.data.image_fit}),
     }
 
 
@@ -157,7 +158,7 @@ class _EpisodeFrames(torch.utils.data.Dataset):
         for view in self.config.views:
             key = self.config.data.image_key(view.name)
             decoded = self.dataset.camera_frames(key, episode.index, range(episode.length))
-            frames[view.name] = resize_frames(decoded, view.height, view.width)
+            frames[view.name] = fit_frames(decoded, view.height, view.width, self.config.data.image_fit)
         return i, frames
 
 

@@ -33,7 +33,7 @@ from ..data.windows import (
     normalizer_from_dataset,
     windows_loader,
 )
-from ..models.config import EnfoldConfig, apply_overrides, get_preset
+from ..models.config import EnfoldConfig, resolve_config
 from ..models.enfold import CONTROL, WEIGHTS_NAME, Enfold, EnfoldBatch, check_checkpoint_format
 from .checkpoint import (
     CheckpointError,
@@ -57,7 +57,8 @@ class NonFiniteLossError(RuntimeError):
 class TrainConfig:
     dataset: str
     output: str
-    preset: str = "tiny"
+    preset: str | None = None  # a named preset (default "tiny"), or
+    config: str | None = None  # a config file (`enfold config init`), not both
     stage: str = "joint"  # or "generator-warmup": the generator alone, video-only, before joint training
     steps: int | None = None  # default: the preset's
     batch_size: int | None = None  # global batch (all processes x accumulation); default: the preset's
@@ -76,7 +77,10 @@ class TrainConfig:
     ema_decay: float | None = None  # EMA of the encoder and action head, used by the control export
     variant: str | None = None  # an ablation of LossConfig.variant
     overrides: tuple[str, ...] = ()  # "dotted.key=value" changes to the preset (models.config.apply_overrides)
-    vae: str | None = None  # a trained VAE directory (the VAE stage's output)
+    vae: str | None = None  # a VAE directory (diffusers AutoencoderKLWan: the VAE stage's output, or Wan 2.1's)
+    encoder_weights: str | None = None  # a DINOv3ViTModel directory (transformers) for the encoder
+    generator_weights: str | None = None  # a CosmosTransformer3DModel directory (diffusers; or a pipeline's)
+    text_encoder: str | None = None  # a transformers or sentence-transformers text model directory
     init_from: str | None = None  # load the generator (and VAE) from an Enfold checkpoint, e.g. the warm-up's
     latent_cache: str | None = None
     text_cache: str | None = None
@@ -103,14 +107,21 @@ class TrainResult:
 
 
 def model_config(cfg: TrainConfig) -> EnfoldConfig:
-    config = apply_overrides(get_preset(cfg.preset), cfg.overrides)
+    config = resolve_config(
+        cfg.preset,
+        cfg.config,
+        cfg.overrides,
+        encoder_weights=cfg.encoder_weights,
+        generator_weights=cfg.generator_weights,
+        vae=cfg.vae,
+        text_encoder=cfg.text_encoder,
+    )
     loss = config.loss
     if cfg.variant:
         loss = dataclasses.replace(loss, variant=cfg.variant)
     if cfg.stage == "generator-warmup":
         loss = dataclasses.replace(loss, variant="video-only")
-    vae = dataclasses.replace(config.vae, pretrained=cfg.vae) if cfg.vae else config.vae
-    return config.replace(loss=loss, vae=vae)
+    return config.replace(loss=loss)
 
 
 def _accelerator(cfg: TrainConfig):
@@ -307,10 +318,11 @@ def _prepare(cfg: TrainConfig) -> _Run:
     normalizer = (
         Normalizer.load(checkpoints[-1] / "norm_stats.json") if cfg.resume else normalizer_from_dataset(dataset, config)
     )
+    from ..models.text_encoder import build_text_encoder, check_text_source
+
+    check_text_source(config.text)  # before the model is built: a text model of other widths is named now
     text_encoder = None
     if cfg.text_cache:
-        from ..models.text_encoder import build_text_encoder
-
         text_encoder = build_text_encoder(config.text, accelerator.device, cache_dir=cfg.text_cache)
     with torch.device(accelerator.device):
         model = Enfold(config, text_encoder=text_encoder)
