@@ -67,7 +67,7 @@ def test_onnx_graphs_give_the_pytorch_chunk(tmp_path, tiny_config):
         v.name: torch.randint(0, 256, (2, 3, v.height, v.width), dtype=torch.uint8, generator=g)
         for v in tiny_config.views
     }
-    canvas = model._canvas(views)
+    canvas = model.canvas(views)
     pooled = torch.randn(2, tiny_config.text.pooled_dim, generator=g)
     horizon = tiny_config.temporal.action_horizon
     state, noise = torch.randn(2, 4, generator=g), torch.randn(2, horizon, 4, generator=g)

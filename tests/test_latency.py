@@ -109,7 +109,7 @@ def test_timed_sampler_is_enfold_imagine(tiny_config):
     observation = _observation(tiny_config, batch=1)
     video = model.imagine(observation, "open the drawer", num_steps=3, generator=torch.Generator().manual_seed(7))
     with torch.no_grad():
-        canvas = model._canvas(observation["views"])
+        canvas = model.canvas(observation["views"])
         z = model.encoder(canvas, text.pooled).z
         condition = model.vae.encode(canvas.unsqueeze(2))
         noise = future_latent_noise(model, condition, torch.Generator().manual_seed(7))

@@ -385,7 +385,7 @@ def test_standalone_copy_runs_without_enfold(tmp_path, monkeypatch):
 
     import openpi_client.websocket_client_policy as wcp
 
-    from enfold.data.windows import resize_frames
+    from enfold.processor import fit_frames
 
     path = tmp_path / "deploy_policy.py"
     path.write_text(Path(robotwin.__file__).read_text())
@@ -394,7 +394,7 @@ def test_standalone_copy_runs_without_enfold(tmp_path, monkeypatch):
     spec = importlib.util.spec_from_file_location("standalone_deploy_policy", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    assert module._library_resize is None
+    assert module._library_fit is None
     monkeypatch.setattr(wcp, "WebsocketClientPolicy", FakeServerClient)
     with pytest.raises(KeyError, match="replan_steps"):  # no preset to fall back on without enfold
         module.get_model({"backend": "remote"})
@@ -404,12 +404,14 @@ def test_standalone_copy_runs_without_enfold(tmp_path, monkeypatch):
     assert env.take_action_cnt == 30
     sent = FakeServerClient.instances[-1].requests[0]["views"]
     monkeypatch.undo()
-    # the standalone resize is the library's, pixel for pixel
+    # the standalone resize and crop are the library's (enfold.processor), pixel for pixel
     image = np.random.default_rng(0).integers(0, 256, size=(240, 320, 3), dtype=np.uint8)
-    for height, width in [(192, 320), (192, 160), (37, 51)]:
-        np.testing.assert_array_equal(
-            module.resize_image(image, height, width), resize_frames(image[None], height, width)[0]
-        )
+    for height, width in [(192, 320), (192, 160), (37, 51), (240, 300), (200, 320)]:
+        for fit in ("resize", "crop"):
+            np.testing.assert_array_equal(
+                module.fit_image(image, height, width, fit), fit_frames(image[None], height, width, fit)[0]
+            )
+        np.testing.assert_array_equal(module.resize_image(image, height, width), module.fit_image(image, height, width))
     assert tuple(sent["front"][0, 0]) == CAMERA_COLOURS["head_camera"]
 
 

@@ -3,8 +3,9 @@
 It loads only a control-only export (RUN_DIR/control: config.json, encoder + action head weights, norm_stats.json;
 never the generator or the VAE), normalizes the proprioceptive state as training did, predicts an action chunk with
 the encoder and the action head, and maps the chunk back to the robot's action space, clamped to the dataset's action
-bounds. Observations are plain numpy: ``{"views": {name: uint8 (H, W, 3)}, "state": (S,), "instruction": str}``,
-or a batch of them with a leading dimension.
+bounds (`enfold.processor.Processor`: the same preprocessing as training). Observations are plain numpy:
+``{"views": {name: uint8 (H, W, 3)}, "state": (S,), "instruction": str}``, or a batch of them with a leading
+dimension; camera images of another size are fitted to the view's by the config's `data.image_fit`.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import torch
 from .data.stats import Normalizer
 from .models.enfold import CONFIG_NAME, CONTROL, WEIGHTS_NAME, Enfold
 from .models.text_encoder import MemoTextEncoder
+from .processor import Processor
 
 NORM_STATS_NAME = "norm_stats.json"
 ENV_CONFIG_NAME = "env_config.json"  # optional: how a simulator rendered the training images (see read_env_config)
@@ -60,20 +62,15 @@ class ControlPolicy:
         for key in (config.data.state_key, config.data.action_key):
             if key not in normalizer.stats:
                 raise ValueError(f"normalization stats of {source or 'the policy'} lack {key!r}")
+        self.processor = Processor(config, normalizer, clamp_actions)
         self.model = model.eval()
         if not isinstance(model.text_encoder, MemoTextEncoder):
             model.text_encoder = MemoTextEncoder(model.text_encoder)  # one text-encoder pass per instruction
         self.config = config
         self.normalizer = normalizer
         self.source = source
-        self.clamp_actions = clamp_actions
         self.generator = torch.Generator().manual_seed(seed)
-        action_stats = normalizer.stats[config.data.action_key]
-        self.action_bounds = (
-            (np.asarray(action_stats["min"], np.float32), np.asarray(action_stats["max"], np.float32))
-            if "min" in action_stats and "max" in action_stats
-            else None
-        )
+        self.action_bounds = self.processor.action_bounds
         self.last_timing: ChunkTiming | None = None
 
     @classmethod
@@ -94,9 +91,17 @@ class ControlPolicy:
         return cls(model, Normalizer.load(directory / NORM_STATS_NAME), str(directory), clamp_actions, seed)
 
     @property
+    def clamp_actions(self) -> bool:
+        return self.processor.clamp_actions
+
+    @clamp_actions.setter
+    def clamp_actions(self, value: bool) -> None:
+        self.processor.clamp_actions = value
+
+    @property
     def view_shapes(self) -> dict[str, tuple[int, int]]:
-        """View name -> (height, width) the model expects."""
-        return {v.name: (v.height, v.width) for v in self.config.views}
+        """View name -> (height, width) the model takes (images of other sizes are fitted: `data.image_fit`)."""
+        return self.processor.view_shapes
 
     @property
     def state_dim(self) -> int:
@@ -121,13 +126,11 @@ class ControlPolicy:
         device = self.model.device
         model_started = time.perf_counter()
         views_t = {k: torch.from_numpy(v).to(device) for k, v in views.items()}
-        state_t = torch.from_numpy(self.normalizer.normalize(self.config.data.state_key, state))
+        state_t = torch.from_numpy(self.processor.normalize_state(state))
         chunk = self.model.act({"views": views_t, "state": state_t}, instruction, generator=self.generator)
         chunk = chunk.float().cpu().numpy()
         model_ms = (time.perf_counter() - model_started) * 1e3
-        actions = self.normalizer.unnormalize(self.config.data.action_key, chunk)
-        if self.clamp_actions and self.action_bounds is not None:
-            actions = np.clip(actions, *self.action_bounds)
+        actions = self.processor.actions(chunk)
         self.last_timing = ChunkTiming(model_ms, (time.perf_counter() - started) * 1e3)
         return actions if batched else actions[0]
 
@@ -155,15 +158,17 @@ class ControlPolicy:
         state = np.atleast_2d(state).astype(np.float32)
         if not np.all(np.isfinite(state)):
             raise ValueError("observation['state'] holds non-finite values")
-        views = {}
+        images = {}
         for name, (height, width) in expected.items():
             image = np.asarray(raw_views[name])
             if image.dtype != np.uint8:
                 raise TypeError(f"view {name!r} must be uint8 (H, W, 3), got dtype {image.dtype}")
-            want = (state.shape[0], height, width, 3) if batched else (height, width, 3)
-            if image.shape != want:
-                raise ValueError(f"view {name!r} must have shape {want}, got {image.shape}")
-            views[name] = np.ascontiguousarray(image if batched else image[None])
+            ndim = 4 if batched else 3
+            if image.ndim != ndim or image.shape[-1] != 3 or (batched and image.shape[0] != state.shape[0]):
+                want = (state.shape[0], height, width, 3) if batched else (height, width, 3)
+                raise ValueError(f"view {name!r} must have shape {want} (any height and width), got {image.shape}")
+            images[name] = image
+        views = self.processor.fit_views(images)  # to the model's view sizes by data.image_fit (a no-op at them)
         instruction = observation.get("instruction")
         if instruction is None:  # a one-task dataset's config names its task (None: the model asks for one)
             instruction = self.config.data.instruction

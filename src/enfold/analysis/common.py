@@ -15,8 +15,8 @@ from safetensors import safe_open
 from ..data.lerobot import DatasetError, LeRobotDataset
 from ..data.windows import window_indices
 from ..models.config import EnfoldConfig
-from ..models.enfold import CONFIG_NAME, WEIGHTS_NAME, Enfold, compose_canvas
-from ..processor import fit_frames
+from ..models.enfold import CONFIG_NAME, WEIGHTS_NAME, Enfold
+from ..processor import compose_canvas, fit_frames
 
 NEUTRAL_PROMPT = "A robot arm operating on a tabletop."  # Appendix C: no task identity in the language
 ILLUMINATION = {"orig": 1.0, "dark": 1.45, "bright": 0.70}  # x, x^1.45, x^0.70, clipped to [0, 1]

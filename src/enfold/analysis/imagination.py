@@ -18,7 +18,8 @@ from PIL import Image, ImageDraw
 
 from ..data.lerobot import LeRobotDataset
 from ..data.windows import EnfoldWindows
-from ..models.enfold import Enfold, compose_canvas
+from ..models.enfold import Enfold
+from ..processor import compose_canvas
 
 ROW_LABELS = ("real", "VAE", "imagined")
 

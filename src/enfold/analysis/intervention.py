@@ -18,8 +18,8 @@ from PIL import Image, ImageDraw
 from tqdm.auto import tqdm
 
 from ..data.stats import Normalizer
-from ..models.enfold import compose_canvas
 from ..policy import NORM_STATS_NAME, ControlPolicy, read_env_config
+from ..processor import compose_canvas
 from . import metrics
 from .common import AnalysisError, clip_span, load_model, save_json
 

@@ -172,6 +172,7 @@ def _run(options: LatencyOptions, log: Callable[[str], None]) -> dict[str, Any]:
     from ..models.enfold import CONTROL, Enfold
     from ..models.fast_path import FastControlPath, precision_dtype
     from ..models.text_encoder import TextFeatures
+    from ..processor import Processor
 
     config = get_preset(options.preset)
     device, dtype = torch.device(options.device), precision_dtype(options.dtype)
@@ -213,13 +214,18 @@ def _run(options: LatencyOptions, log: Callable[[str], None]) -> dict[str, Any]:
     full_steps = config.generator.sampling_steps
     sampler_steps = options.sampler_steps or full_steps
 
+    processor = Processor(config)  # the views to the canvas exactly as ControlPolicy and training make it
+
+    def preprocess(views: dict[str, torch.Tensor]) -> torch.Tensor:
+        return processor.canvas(views, device)
+
     def control(stages: _Stages, path: FastControlPath) -> torch.Tensor:
-        canvas = stages("preprocess", model._canvas, views)  # host uint8 -> device float canvas in [0, 1]
+        canvas = stages("preprocess", preprocess, views)  # host uint8 -> device float canvas in [0, 1]
         z = stages("encoder", path.encode, canvas, text.pooled)
         return stages("action_head", path.chunk, z, state, noise)
 
     def generator_in_the_loop(stages: _Stages) -> torch.Tensor:
-        canvas = stages("preprocess", model._canvas, views)
+        canvas = stages("preprocess", preprocess, views)
         z = stages("encoder", cached.encode, canvas, text.pooled)
         latent = stages("vae_encode", model.vae.encode, canvas.unsqueeze(2))
         stages("generator_forward", current_frame_forward, model, latent, text, z)
@@ -228,7 +234,7 @@ def _run(options: LatencyOptions, log: Callable[[str], None]) -> dict[str, Any]:
     future_noise: dict[str, torch.Tensor] = {}
 
     def imagine_then_act(stages: _Stages) -> torch.Tensor:
-        canvas = stages("preprocess", model._canvas, views)
+        canvas = stages("preprocess", preprocess, views)
         z = stages("encoder", cached.encode, canvas, text.pooled)
         condition = stages("vae_encode", model.vae.encode, canvas.unsqueeze(2))
         if "x" not in future_noise:
@@ -244,7 +250,7 @@ def _run(options: LatencyOptions, log: Callable[[str], None]) -> dict[str, Any]:
         "imagine-then-act": imagine_then_act,
     }
     with torch.inference_mode():
-        z_fixed = cached.encode(model._canvas(views), text.pooled)
+        z_fixed = cached.encode(preprocess(views), text.pooled)
     head_runners: dict[str, Callable[[_Stages], torch.Tensor]] = {
         "cached": lambda s: s("action_head", cached.chunk, z_fixed, state, noise),
         "uncached": lambda s: s("action_head", uncached.chunk, z_fixed, state, noise),
@@ -379,7 +385,7 @@ def current_frame_forward(model: Any, latent: torch.Tensor, text: Any, z: torch.
     """One generator forward over the current frame's latent alone (clean, at the conditioning noise level), as a
     generator-in-the-loop policy runs per chunk to read the video model's features; returns the last tap."""
     sigmas = latent.new_full((latent.shape[0],), model.config.generator.conditioning_sigma)
-    frame_sigmas, mask = model._frame_conditioning(sigmas, latent)
+    frame_sigmas, mask = model.frame_conditioning(sigmas, latent)
     out = model.generator(latent, frame_sigmas, mask, text.tokens, text.mask, z, taps=model.config.teacher_taps)
     return out.taps[-1] if out.taps else out.velocity
 
@@ -398,7 +404,7 @@ def sample_future(
 
     def velocity(future: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
         clip = torch.cat([condition, future], 2)
-        frame_sigmas, mask = model._frame_conditioning(sigmas, clip)
+        frame_sigmas, mask = model.frame_conditioning(sigmas, clip)
         return model.generator(clip, frame_sigmas, mask, text.tokens, text.mask, z).velocity[:, :, 1:]
 
     sigmas = model.generator_schedule.inference_sigmas(num_steps, condition.device)

@@ -25,7 +25,7 @@ import torch
 
 from ..models.config import EnfoldConfig
 from ..models.enfold import EnfoldBatch
-from ..processor import fit_frames
+from ..processor import Processor, fit_frames
 from .lerobot import DatasetError, LeRobotDataset
 from .stats import Normalizer
 
@@ -167,8 +167,9 @@ class EnfoldWindows(torch.utils.data.Dataset):
             )
         if labelled:
             self.normalizer = normalizer or normalizer_from_dataset(dataset, config)
-            self.state = self.normalizer.normalize(config.data.state_key, dataset.columns[config.data.state_key])
-            self.actions = self.normalizer.normalize(config.data.action_key, dataset.columns[config.data.action_key])
+            processor = Processor(config, self.normalizer)  # the state as ControlPolicy will normalize it
+            self.state = processor.normalize_state(dataset.columns[config.data.state_key])
+            self.actions = processor.normalize_actions(dataset.columns[config.data.action_key])
         else:  # video only: the action head's inputs are placeholders that the masked action loss never reads
             heads, self.normalizer = config.action_head, None
             self.state = np.zeros((dataset.num_frames, heads.state_dim), np.float32)

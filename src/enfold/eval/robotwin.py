@@ -56,10 +56,10 @@ import numpy as np
 # Module level needs numpy only, so that this file also runs as a standalone copy (the remote backend's
 # deploy_policy.py) in a RoboTwin environment without enfold; with enfold importable, its own pieces are used.
 try:
-    from enfold.data.windows import resize_frames as _library_resize
     from enfold.models.enfold import CONFIG_NAME
+    from enfold.processor import fit_image as _library_fit
 except ImportError:  # a standalone copy
-    _library_resize = None
+    _library_fit = None
     CONFIG_NAME = "config.json"
 
 # Model view name -> RoboTwin camera (the paper-robotwin preset's views: front over the two wrists).
@@ -74,6 +74,7 @@ class ChunkBackend(Protocol):
 
     name: str  # for error messages: the checkpoint or the server
     view_shapes: dict[str, tuple[int, int]]  # view name -> (height, width) the model reads
+    image_fit: str  # how a camera image becomes a view: "resize" or "crop" (the config's data.image_fit)
     state_dim: int
     horizon: int  # action chunk length
     replan_steps: int  # default actions executed per chunk
@@ -91,6 +92,7 @@ class LocalBackend:
         config = policy.config
         self.name = str(getattr(policy, "source", "") or config.name)
         self.view_shapes = dict(policy.view_shapes)
+        self.image_fit = str(config.data.image_fit)
         self.state_dim = int(policy.state_dim)
         self.horizon = int(config.temporal.action_horizon)
         self.replan_steps = int(config.temporal.replan_steps)
@@ -124,6 +126,7 @@ class RemoteBackend:
             )
         self.name += f" ({metadata.get('checkpoint') or 'enfold'})"
         self.view_shapes = {str(k): (int(v[0]), int(v[1])) for k, v in metadata["views"].items()}
+        self.image_fit = str(metadata.get("image_fit", "resize"))  # servers before image_fit existed resized
         self.state_dim = int(metadata["state_dim"])
         self.horizon = int(metadata["action_horizon"])
         self.replan_steps = int(replan_steps)
@@ -152,14 +155,33 @@ class RemoteBackend:
 
 
 def resize_image(image: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(h, w, 3) uint8 -> (height, width, 3) uint8 with training's resize (antialiased bilinear, `resize_frames`)."""
-    if image.shape[:2] == (height, width):
-        return image
-    if _library_resize is not None:
-        return _library_resize(image[None], height, width)[0]
-    import torch  # a standalone copy: the same operation as enfold.data.windows.resize_frames (a test checks)
+    """(h, w, 3) uint8 -> (height, width, 3) uint8 with training's resize (antialiased bilinear)."""
+    return fit_image(image, height, width, "resize")
+
+
+def fit_image(image: np.ndarray, height: int, width: int, fit: str = "resize") -> np.ndarray:
+    """(h, w, 3) uint8 -> (height, width, 3) uint8 as training makes a view (`enfold.processor.fit_image`:
+    "resize" scales, "crop" cuts the centre to the view's aspect first)."""
+    if _library_fit is not None:
+        return _library_fit(image, height, width, fit)
+    # a standalone copy of enfold.processor.fit_frames (a test checks that both give the same pixels)
+    import torch
     import torch.nn.functional as F
 
+    if fit not in ("resize", "crop"):
+        raise ValueError(f"image fit must be 'resize' or 'crop', got {fit!r}")
+    if image.shape[:2] == (height, width):
+        return image
+    if fit == "crop":
+        h, w = image.shape[:2]
+        if w * height > h * width:
+            cw = max(1, round(h * width / height))
+            image = image[:, (w - cw) // 2 : (w - cw) // 2 + cw]
+        else:
+            ch = max(1, round(w * height / width))
+            image = image[(h - ch) // 2 : (h - ch) // 2 + ch]
+        if image.shape[:2] == (height, width):
+            return np.ascontiguousarray(image)
     x = torch.from_numpy(np.ascontiguousarray(image)[None]).permute(0, 3, 1, 2).float()
     x = F.interpolate(x, size=(height, width), mode="bilinear", antialias=True, align_corners=False)
     return x.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()[0]
@@ -204,11 +226,12 @@ def encode_observation(
     view_shapes: Mapping[str, tuple[int, int]],
     state_dim: int,
     cameras: Mapping[str, str],
+    image_fit: str = "resize",
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """RoboTwin observation -> (views at the model's shapes, joint state): the model's observation layout."""
     views = {}
     for name, (height, width) in view_shapes.items():
-        views[name] = resize_image(camera_image(observation, cameras[name]), height, width)
+        views[name] = fit_image(camera_image(observation, cameras[name]), height, width, image_fit)
     return views, joint_state(observation, state_dim)
 
 
@@ -277,7 +300,8 @@ class RoboTwinPolicy:
                 raise ValueError(f"TASK_ENV.get_instruction() returned {instruction!r}, not an instruction")
             self.instruction = instruction
         backend = self.backend
-        views, state = encode_observation(observation, backend.view_shapes, backend.state_dim, self.cameras)
+        fit = getattr(backend, "image_fit", "resize")
+        views, state = encode_observation(observation, backend.view_shapes, backend.state_dim, self.cameras, fit)
         chunk = backend.infer({"views": views, "state": state, "instruction": self.instruction})
         chunk = np.asarray(chunk, dtype=np.float32)
         action_dim = state.shape[0]  # qpos targets share joint_action["vector"]'s layout

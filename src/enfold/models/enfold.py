@@ -20,8 +20,9 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from torch import nn
 
+from ..processor import batched_image, canvas_tensor
 from .action_head import ActionHead
-from .config import EnfoldConfig, ViewLayout
+from .config import EnfoldConfig
 from .encoder import PredictiveEncoder
 from .flow import FlowSchedule, add_noise, euler_sample, velocity_target
 from .generator import GeneratorOutput, VideoGenerator
@@ -94,17 +95,6 @@ def _action_mask(batch: EnfoldBatch, device: torch.device) -> torch.Tensor | Non
         return is_pad
     unlabelled = ~batch.action_labelled.to(device).bool()[:, None].expand(-1, batch.actions.shape[1])
     return unlabelled if is_pad is None else is_pad | unlabelled
-
-
-def compose_canvas(views: Mapping[str, torch.Tensor], layout: tuple[ViewLayout, ...]) -> torch.Tensor:
-    """Tile the views on one canvas (..., 3, H, W), each at its place in the preset's layout."""
-    first = views[layout[0].name]
-    height = max(v.top + v.height for v in layout)
-    width = max(v.left + v.width for v in layout)
-    canvas = first.new_zeros(*first.shape[:-2], height, width)
-    for view in layout:
-        canvas[..., view.top : view.top + view.height, view.left : view.left + view.width] = views[view.name]
-    return canvas
 
 
 def training_components(config: EnfoldConfig) -> tuple[str, ...]:
@@ -216,8 +206,9 @@ class Enfold(nn.Module):
                 f"last dimension {dim} and {ndim} dimensions"
             )
 
-    def _canvas(self, views: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        return compose_canvas({k: _as_float_image(v.to(self.device)) for k, v in views.items()}, self.config.views)
+    def canvas(self, views: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The encoder's input from views at the config's sizes: tiled, float in [0, 1], on the model's device."""
+        return canvas_tensor(views, self.config.views, self.device)
 
     # --- training -------------------------------------------------------------------------------------------------
 
@@ -259,7 +250,7 @@ class Enfold(nn.Module):
         batch_size, device = batch.state.shape[0], self.device
         text = batch.text.to(device) if batch.text is not None else self.encode_text(batch.instruction, batch_size)
         state, actions = batch.state.to(device).float(), batch.actions.to(device).float()
-        encoded = self.encoder(self._canvas(batch.views), text.pooled)
+        encoded = self.encoder(self.canvas(batch.views), text.pooled)
         variant = cfg.loss.variant
         zero = encoded.z.new_zeros(())
 
@@ -309,7 +300,7 @@ class Enfold(nn.Module):
         taps: tuple[int, ...],
     ) -> GeneratorOutput:
         """One generator pass over the real future noised to `sigmas`, the conditioning frame kept clean."""
-        frame_sigmas, condition_mask = self._frame_conditioning(sigmas, latents)
+        frame_sigmas, condition_mask = self.frame_conditioning(sigmas, latents)
         noisy = torch.where(condition_mask.bool(), latents, add_noise(latents, noise, sigmas))
         return self.generator(noisy, frame_sigmas, condition_mask, text.tokens, text.mask, z, taps=taps)
 
@@ -350,7 +341,7 @@ class Enfold(nn.Module):
                 f"{expected_frames} (current + {cfg.temporal.vae_future_frames} at stride "
                 f"{cfg.temporal.video_stride})"
             )
-        return self._canvas(batch.video).transpose(1, 2)
+        return self.canvas(batch.video).transpose(1, 2)
 
     def _future_latents(self, batch: EnfoldBatch) -> torch.Tensor:
         cfg = self.config
@@ -366,7 +357,7 @@ class Enfold(nn.Module):
             return latents
         return self.vae.encode(self._future_clip(batch))
 
-    def _frame_conditioning(self, sigmas: torch.Tensor, latents: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def frame_conditioning(self, sigmas: torch.Tensor, latents: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-frame noise levels (the clean conditioning frame at `conditioning_sigma`) and the condition mask."""
         batch, _, frames, h, w = latents.shape
         is_condition = torch.zeros(frames, device=latents.device, dtype=latents.dtype)
@@ -391,11 +382,12 @@ class Enfold(nn.Module):
 
     # --- inference ------------------------------------------------------------------------------------------------
 
-    def _observation(self, observation: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor | None, int]:
+    def prepare_observation(self, observation: Mapping[str, Any]) -> tuple[torch.Tensor, torch.Tensor | None, int]:
+        """(canvas, state or None, batch size) of an observation whose views are at the config's sizes."""
         if not isinstance(observation, Mapping) or "views" not in observation:
             raise ValueError("observation must be a mapping with 'views' (name -> image) and 'state'")
         views = (
-            {k: _batched_image(v) for k, v in observation["views"].items()}
+            {k: batched_image(v) for k, v in observation["views"].items()}
             if isinstance(observation["views"], Mapping)
             else observation["views"]
         )
@@ -407,7 +399,7 @@ class Enfold(nn.Module):
             state = state.unsqueeze(0) if state.ndim == 1 else state
             self._check_vector(state, self.config.action_head.state_dim, "observation['state']", 2)
             state = state.to(self.device)
-        return self._canvas(views), state, batch_size
+        return self.canvas(views), state, batch_size
 
     @torch.no_grad()
     def act(
@@ -419,7 +411,7 @@ class Enfold(nn.Module):
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """An action chunk (B, horizon, action_dim) in the model's (normalized) action space: U and D only."""
-        canvas, state, batch_size = self._observation(observation)
+        canvas, state, batch_size = self.prepare_observation(observation)
         if state is None:
             raise ValueError("observation['state'] is missing: the action head reads the proprioceptive state")
         text = self.encode_text(instruction, batch_size)
@@ -437,7 +429,7 @@ class Enfold(nn.Module):
         """Sample p(y | c, e, z) and decode it: (B, 3, 1 + F, H, W) in [0, 1], the current frame first."""
         if not {"generator", "vae"} <= set(self.components):
             raise RuntimeError("imagine needs the generator and the VAE; load the full checkpoint, not the control one")
-        canvas, _, batch_size = self._observation(observation)
+        canvas, _, batch_size = self.prepare_observation(observation)
         text = self.encode_text(instruction, batch_size)
         z = self.encoder(canvas, text.pooled).z if self.generator.z_proj is not None else None  # video-only: no z
         condition = self.vae.encode(canvas.unsqueeze(2))  # the causal VAE encodes the first frame on its own
@@ -446,7 +438,7 @@ class Enfold(nn.Module):
 
         def velocity(future: torch.Tensor, sigmas: torch.Tensor) -> torch.Tensor:
             clip = torch.cat([condition, future], 2)
-            frame_sigmas, mask = self._frame_conditioning(sigmas, clip)
+            frame_sigmas, mask = self.frame_conditioning(sigmas, clip)
             return self.generator(clip, frame_sigmas, mask, text.tokens, text.mask, z).velocity[:, :, 1:]
 
         sigmas = self.generator_schedule.inference_sigmas(
@@ -529,17 +521,3 @@ def _spatial_patch(config: EnfoldConfig) -> int:
 
 def _randn_like(x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
     return torch.randn(x.shape, generator=generator, dtype=x.dtype, device="cpu").to(x.device)
-
-
-def _as_float_image(image: torch.Tensor) -> torch.Tensor:
-    return image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
-
-
-def _batched_image(image: Any) -> torch.Tensor:
-    """Accept (H, W, 3) / (3, H, W) / (B, ...) arrays or tensors, uint8 or float; return (B, 3, H, W)."""
-    tensor = torch.from_numpy(np.ascontiguousarray(image)) if isinstance(image, np.ndarray) else torch.as_tensor(image)
-    if tensor.ndim == 3:
-        tensor = tensor.unsqueeze(0)
-    if tensor.ndim == 4 and tensor.shape[-1] == 3 and tensor.shape[1] != 3:
-        tensor = tensor.permute(0, 3, 1, 2)
-    return tensor

@@ -144,7 +144,7 @@ class FastControlPath:
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """`Enfold.act` on this path: the same observation checks and text encoder, then encoder + action head."""
-        canvas, state, batch_size = self.model._observation(observation)
+        canvas, state, batch_size = self.model.prepare_observation(observation)
         if state is None:
             raise ValueError("observation['state'] is missing: the action head reads the proprioceptive state")
         text = self.model.encode_text(instruction, batch_size)

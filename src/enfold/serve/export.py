@@ -116,6 +116,7 @@ def export_onnx(
     """Export the encoder and the action head of `checkpoint` to `output`, verify with onnxruntime (CPU) on fresh
     random inputs against PyTorch, fail if any output differs by more than `atol`; returns the manifest."""
     from ..models.enfold import CONFIG_NAME, CONTROL, Enfold
+    from ..processor import Processor
 
     _require_onnx()
     if opset < MIN_OPSET:
@@ -132,9 +133,16 @@ def export_onnx(
     head = config.action_head
     h, w = config.canvas_size
 
+    processor = Processor(config)
+
     def inputs(generator: torch.Generator) -> dict[str, torch.Tensor]:
+        # the canvas as every consumer makes it: uint8 views through enfold.processor (what the graph will be fed)
+        views = {
+            v.name: torch.randint(0, 256, (batch, 3, v.height, v.width), dtype=torch.uint8, generator=generator)
+            for v in config.views
+        }
         return {
-            "canvas": torch.rand(batch, 3, h, w, generator=generator),
+            "canvas": processor.canvas(views),
             "text_pooled": torch.randn(batch, config.text.pooled_dim, generator=generator),
             "state": torch.randn(batch, head.state_dim, generator=generator),
             "noise": torch.randn(batch, config.temporal.action_horizon, head.action_dim, generator=generator),
@@ -218,10 +226,12 @@ def export_onnx(
         },
         "dtype": "float32",
         "canvas": {"views": [vars(v) for v in config.views], "range": "[0, 1], channels first"},
+        "preprocessing": {**processor.describe(), "code": "enfold.processor.Processor (as ControlPolicy runs it)"},
         "text_encoder": f"not exported: run {config.text.source!r} in PyTorch (enfold.models.text_encoder) once per "
         "instruction and feed its pooled output as text_pooled",
-        "state": "normalized with norm_stats.json (observation.state), as ControlPolicy does",
-        "actions": "normalized action space: unnormalize with norm_stats.json (action)",
+        "state": f"normalized with norm_stats.json ({config.data.state_key}), as ControlPolicy does",
+        "actions": f"normalized action space: unnormalize with norm_stats.json ({config.data.action_key}) and clamp to "
+        "its min/max (Processor.actions)",
         "verification": {
             "atol": atol,
             "max_abs_error": errors,

@@ -129,6 +129,8 @@ class PolicyServer:
             "version": __version__,
             "checkpoint": str(getattr(policy, "source", "")),
             "views": {name: [h, w, 3] for name, (h, w) in self.view_shapes.items()},
+            # how a camera image becomes a view of that size (enfold.processor.fit_image): "resize" or "crop"
+            "image_fit": policy.config.data.image_fit,
             "state_dim": int(policy.state_dim),
             "action_dim": int(policy.action_dim),
             "action_horizon": int(policy.config.temporal.action_horizon),

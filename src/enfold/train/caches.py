@@ -39,10 +39,9 @@ from ..data.windows import (
     window_indices,
 )
 from ..models.config import EnfoldConfig
-from ..models.enfold import compose_canvas
 from ..models.text_encoder import CachedTextEncoder, HFTextEncoder, build_text_encoder
 from ..models.vae import VideoVAE
-from ..processor import fit_frames
+from ..processor import compose_canvas, fit_frames
 
 LATENT_CACHE_FORMAT = "enfold-latent-cache-1"
 MANIFEST_NAME = "manifest.json"

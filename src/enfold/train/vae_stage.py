@@ -45,8 +45,8 @@ from torch.utils.data import Subset
 from ..data.lerobot import LeRobotDataset
 from ..data.windows import EnfoldWindows, ForkSafeDataLoader
 from ..models.config import EnfoldConfig, ViewLayout, get_preset
-from ..models.enfold import compose_canvas
 from ..models.vae import load_wan_vae, wan_vae
+from ..processor import compose_canvas
 
 REPORT_NAME = "vae_stage.json"
 INCOMPLETE_SUFFIX = ".incomplete"
