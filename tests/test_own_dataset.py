@@ -28,7 +28,7 @@ FEATURES = {
 }
 
 
-def write_own_dataset(root, lengths=(20, 24), fps=15, task=TASK, seed=0):
+def write_own_dataset(root, lengths=(20, 24), fps=15, task=TASK, seed=0, offset=0.0):
     rng = np.random.default_rng(seed)
     with LeRobotWriter(root, fps=fps, features=FEATURES, robot_type="towel-bot", crf=30, pix_fmt="yuv420p") as w:
         for length in lengths:
@@ -38,8 +38,8 @@ def write_own_dataset(root, lengths=(20, 24), fps=15, task=TASK, seed=0):
             w.add_episode(
                 {
                     "image": image,
-                    "state": rng.normal(size=(length, DIM)).astype(np.float32),
-                    "actions": rng.normal(size=(length, DIM)).astype(np.float32),
+                    "state": (rng.normal(size=(length, DIM)) + offset).astype(np.float32),
+                    "actions": (rng.normal(size=(length, DIM)) * (1 + offset)).astype(np.float32),
                 },
                 task,
             )
@@ -143,3 +143,43 @@ def test_another_frame_rate_is_refused(own_config, tmp_path, capsys):
     assert main(argv) == 2
     assert "30 fps; config 'tiny-towels' is for data.fps 15" in capsys.readouterr().err
     assert LeRobotDataset(other).fps == 30
+
+
+def test_several_datasets_train_together_with_combined_stats(own_dataset, own_config, tmp_path, capsys):
+    """Two recording days under one config: every window of both is trained on, and the normalization saved with
+    the checkpoint and the control export is that of both datasets together (not of either)."""
+    from enfold.data.stats import Normalizer
+
+    second = write_own_dataset(tmp_path / "day2", lengths=(16, 18), seed=1, offset=3.0)
+    run = tmp_path / "run"
+    argv = ["train", "--config", str(own_config), "--dataset", str(own_dataset), str(second), "--output", str(run)]
+    assert main([*argv, "--steps", "2", "--batch-size", "2", "--warmup-steps", "1"]) == 0
+    datasets = [LeRobotDataset(own_dataset), LeRobotDataset(second)]
+    for key in ("state", "actions"):
+        both = np.concatenate([d.columns[key] for d in datasets]).astype(np.float64)
+        for saved in (run / "control" / "norm_stats.json", run / "checkpoints" / "step-000002" / "norm_stats.json"):
+            stats = Normalizer.load(saved).stats[key]
+            np.testing.assert_allclose(stats["mean"], both.mean(0), atol=1e-5)
+            np.testing.assert_allclose(stats["std"], both.std(0), atol=1e-5)
+            np.testing.assert_array_equal(stats["min"], both.min(0).astype(np.float32))
+            np.testing.assert_array_equal(stats["max"], both.max(0).astype(np.float32))
+        assert not np.allclose(both.mean(0), datasets[0].columns[key].mean(0), atol=0.1)
+    recorded = json.loads((run / "run_config.json").read_text())["train"]["dataset"]
+    assert recorded == [str(own_dataset), str(second)]
+    # the run's windows are both datasets' (44 + 34), each window once per epoch
+    head = ["train", "--config", str(own_config), "--dataset"]
+    capsys.readouterr()
+    assert main([*head, str(own_dataset), str(second), "--output", str(tmp_path / "r2"), "--batch-size", "80"]) == 2
+    assert "78 windows cannot fill one batch of 80" in capsys.readouterr().err
+    # every dataset is checked against the config, and named
+    from conftest import write_synthetic_dataset
+
+    write_synthetic_dataset(tmp_path / "tiny", lengths=(20,))
+    for extra, expected in (
+        ([str(tmp_path / "tiny")], f"{tmp_path / 'tiny'}: config 'tiny-towels' needs features"),
+        ([str(write_own_dataset(tmp_path / "fast", lengths=(20,), fps=30))], "30 fps"),
+        ([str(own_dataset)], "--dataset names a dataset twice"),
+    ):
+        assert main([*head, str(own_dataset), *extra, "--output", str(tmp_path / "bad")]) == 2
+        err = capsys.readouterr().err
+        assert expected in err and err.count("\n") == 1, err

@@ -141,6 +141,9 @@ def _train(args: argparse.Namespace) -> int:
 
     fields = {f for f in TrainConfig.__dataclass_fields__}
     given = {k: tuple(v) if isinstance(v, list) else v for k, v in vars(args).items() if k in fields and v is not None}
+    for key in ("dataset", "latent_cache"):  # one dataset stays a plain path (as run_config.json records it)
+        if isinstance(given.get(key), tuple) and len(given[key]) == 1:
+            given[key] = given[key][0]
     config = TrainConfig(**given, overrides=tuple(args.set or ()))
     result = train(config)
     if result.control is not None:  # the main process reports
@@ -321,7 +324,13 @@ def build_parser() -> argparse.ArgumentParser:
     collect.set_defaults(func=_collect)
 
     train = sub.add_parser("train", help="train Enfold on a LeRobot dataset (accelerate launch / torchrun for many)")
-    train.add_argument("--dataset", required=True)
+    train.add_argument(
+        "--dataset",
+        required=True,
+        nargs="+",
+        metavar="DIR",
+        help="LeRobot v3.0 dataset(s); several train together under one config, their stats combined",
+    )
     train.add_argument("--output", required=True, help="the run directory")
     train.add_argument("--stage", default="joint", choices=["joint", "generator-warmup"])
     train.add_argument(
@@ -345,7 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--ema-decay", type=float)
     _add_weights(train, "encoder_weights", "generator_weights", "vae", "text_encoder")
     train.add_argument("--init-from", help="an Enfold checkpoint to start the generator and VAE from")
-    train.add_argument("--latent-cache", help="a latent cache directory (enfold cache)")
+    train.add_argument(
+        "--latent-cache", nargs="+", metavar="DIR", help="latent cache directories (enfold cache), one per --dataset"
+    )
     train.add_argument("--text-cache", help="a directory for instruction embeddings")
     train.add_argument("--frame-cache", help="a directory for decoded frames at the training resolution")
     train.add_argument(

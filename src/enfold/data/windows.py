@@ -78,6 +78,26 @@ def check_dataset_fits(dataset: LeRobotDataset, config: EnfoldConfig, labelled: 
         raise DatasetError(f"{dataset.root}: the dataset has no frames")
 
 
+def normalizer_from_datasets(datasets: Sequence[LeRobotDataset], config: EnfoldConfig) -> Normalizer:
+    """One normalization for several datasets trained together: their state/action stats combined as LeRobot
+    aggregates episodes (exact count-weighted mean/std, min of mins, max of maxes, count-weighted quantiles)."""
+    if len(datasets) == 1:
+        return normalizer_from_dataset(datasets[0], config)
+    from .stats import aggregate_stats, feature_stats
+
+    keys = (config.data.state_key, config.data.action_key)
+    combined = {}
+    for key in keys:
+        parts = []
+        for dataset in datasets:
+            stats = dataset.stats.get(key) or feature_stats(dataset.columns[key])
+            if "count" not in stats:
+                stats = {**stats, "count": np.array([dataset.num_frames])}
+            parts.append(stats)
+        combined[key] = aggregate_stats(parts)
+    return Normalizer.from_dataset_stats(combined, keys, config.data.normalization)
+
+
 def normalizer_from_dataset(dataset: LeRobotDataset, config: EnfoldConfig) -> Normalizer:
     keys = (config.data.state_key, config.data.action_key)
     if all(k in dataset.stats for k in keys):

@@ -30,7 +30,7 @@ from ..data.windows import (
     FrameCache,
     MixedOrder,
     check_dataset_fits,
-    normalizer_from_dataset,
+    normalizer_from_datasets,
     windows_loader,
 )
 from ..models.config import EnfoldConfig, resolve_config
@@ -55,7 +55,7 @@ class NonFiniteLossError(RuntimeError):
 
 @dataclass(frozen=True)
 class TrainConfig:
-    dataset: str
+    dataset: str | tuple[str, ...]  # one LeRobot dataset, or several trained together (one config, combined stats)
     output: str
     preset: str | None = None  # a named preset (default "tiny"), or
     config: str | None = None  # a config file (`enfold config init`), not both
@@ -82,7 +82,7 @@ class TrainConfig:
     generator_weights: str | None = None  # a CosmosTransformer3DModel directory (diffusers; or a pipeline's)
     text_encoder: str | None = None  # a transformers or sentence-transformers text model directory
     init_from: str | None = None  # load the generator (and VAE) from an Enfold checkpoint, e.g. the warm-up's
-    latent_cache: str | None = None
+    latent_cache: str | tuple[str, ...] | None = None  # one per dataset, in the same order
     text_cache: str | None = None
     frame_cache: str | None = None
     video_datasets: tuple[str, ...] = ()  # action-free video (G2R and R2G only), mixed into every batch
@@ -199,9 +199,9 @@ class _Run:
     config: EnfoldConfig
     accelerator: Any
     run_dir: Path
-    dataset: LeRobotDataset
+    datasets: list[LeRobotDataset]
     normalizer: Normalizer
-    windows: EnfoldWindows
+    windows: torch.utils.data.Dataset  # the labelled windows of every dataset, one after the other
     video_windows: list[EnfoldWindows]  # action-free video, `video_per_batch` windows of each batch
     video_per_batch: int
     model: Enfold  # the unwrapped model (EMA, checkpoints, export)
@@ -251,7 +251,9 @@ def train(cfg: TrainConfig) -> TrainResult:
     control = None
     if run.main:
         unwrapped = run.accelerator.unwrap_model(run.ddp_model)
-        control = export_control(run.run_dir, unwrapped, run.normalizer, run.ema, recorded_env_config(run.dataset))
+        records = [recorded_env_config(d) for d in run.datasets]
+        env_config = records[0] if all(r == records[0] for r in records) else None  # simulators that differ: none
+        control = export_control(run.run_dir, unwrapped, run.normalizer, run.ema, env_config)
     run.accelerator.wait_for_everyone()
     wall = time.perf_counter() - clock["started"]
     return TrainResult(run.run_dir, state.step, first or {}, last, wall, run.last_checkpoint, control)
@@ -313,11 +315,21 @@ def _prepare(cfg: TrainConfig) -> _Run:
     per_rank = global_batch // (world * cfg.grad_accum)
     torch.manual_seed(cfg.seed + rank)
 
-    dataset = LeRobotDataset(cfg.dataset)
-    check_dataset_fits(dataset, config)  # before building a model that may have billions of parameters
-    normalizer = (
-        Normalizer.load(checkpoints[-1] / "norm_stats.json") if cfg.resume else normalizer_from_dataset(dataset, config)
-    )
+    roots = dataset_roots(cfg)
+    datasets = [LeRobotDataset(root) for root in roots]
+    for dataset in datasets:
+        check_dataset_fits(dataset, config)  # before building a model that may have billions of parameters
+    rates = {str(d.root): d.fps for d in datasets}
+    if len(set(rates.values())) > 1:
+        raise DatasetError(f"datasets of different frame rates {rates}: horizons and strides count frames")
+    dataset = datasets[0]
+    latent_caches = _as_tuple(cfg.latent_cache)
+    if latent_caches and len(latent_caches) != len(datasets):
+        raise ValueError(f"--latent-cache: {len(latent_caches)} caches for {len(datasets)} datasets (one each)")
+    if cfg.resume:
+        normalizer = Normalizer.load(checkpoints[-1] / "norm_stats.json")
+    else:
+        normalizer = normalizer_from_datasets(datasets, config)  # combined over every dataset of the run
     from ..models.text_encoder import build_text_encoder, check_text_source
 
     check_text_source(config.text)  # before the model is built: a text model of other widths is named now
@@ -330,18 +342,22 @@ def _prepare(cfg: TrainConfig) -> _Run:
         _init_generator_from(model, Path(cfg.init_from))
     if cfg.gradient_checkpointing:
         model.enable_gradient_checkpointing()
-    frame_cache = FrameCache(dataset, config, cfg.frame_cache) if cfg.frame_cache else None
-    latent_cache = _open_latent_cache(cfg, dataset, config, model)
-    if latent_cache and config.training.random_shift:
+    parts = []
+    for i, each in enumerate(datasets):
+        frame_cache = FrameCache(each, config, cfg.frame_cache) if cfg.frame_cache else None
+        latent_cache = _open_latent_cache(cfg, each, config, model, latent_caches[i] if latent_caches else None)
+        parts.append(EnfoldWindows(each, config, normalizer, frame_cache=frame_cache, **latent_cache))
+    windows = parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
+    if latent_caches and config.training.random_shift:
         warnings.warn(
             "training.random_shift over a latent cache shifts only the encoder's frames: the teacher's clip stays "
             "unshifted (on the embedded benchmark this cost Enfold 9 points; README, 'The recipe')",
             stacklevel=2,
         )
-    windows = EnfoldWindows(dataset, config, normalizer, frame_cache=frame_cache, **latent_cache)
     video_windows, video_per_batch = _video_windows(cfg, config, dataset, model, per_rank)
     if EpochOrder.batches_per_epoch(len(windows), world, per_rank - video_per_batch) == 0:
-        raise DatasetError(f"{cfg.dataset}: {len(windows)} windows cannot fill one batch of {global_batch}")
+        where = " + ".join(map(str, roots))
+        raise DatasetError(f"{where}: {len(windows)} windows cannot fill one batch of {global_batch}")
     if cfg.stage == "generator-warmup":  # the generator alone trains; nothing else runs (DDP sees no idle weights)
         for name, module in model.named_children():
             module.requires_grad_(name == "generator")
@@ -381,7 +397,7 @@ def _prepare(cfg: TrainConfig) -> _Run:
             json.dumps({"train": dataclasses.asdict(cfg), "model": config.to_dict()}, indent=2) + "\n"
         )
     return _Run(
-        cfg, config, accelerator, run_dir, dataset, normalizer, windows, video_windows, video_per_batch, model,
+        cfg, config, accelerator, run_dir, datasets, normalizer, windows, video_windows, video_per_batch, model,
         ddp_model, parameters, optimizer, scheduler, ema, state, total_steps, global_batch, per_rank,
         checkpoints[-1] if checkpoints else None,
     )  # fmt: skip
@@ -455,7 +471,6 @@ def _open_latent_cache(
     cfg: TrainConfig, dataset: LeRobotDataset, config: EnfoldConfig, model: Enfold, path: str | None = None
 ) -> dict:
     """The precomputed latents, refused if the dataset, the clip geometry or the VAE changed since."""
-    path = path or cfg.latent_cache
     if not path:
         return {}
     if not config.uses_generator:
@@ -499,7 +514,7 @@ def _video_windows(
         check_dataset_fits(video, config, labelled=False)
         if video.info.get("fps") != dataset.info.get("fps"):
             raise DatasetError(
-                f"{root}: {video.info.get('fps')} fps, the labelled dataset {cfg.dataset} {dataset.info.get('fps')}: "
+                f"{root}: {video.info.get('fps')} fps, the labelled dataset {dataset.root} {dataset.info.get('fps')}: "
                 "the future clip's stride counts frames, so both must have the same rate"
             )
         frame_cache = FrameCache(video, config, cfg.frame_cache) if cfg.frame_cache else None
@@ -507,6 +522,22 @@ def _video_windows(
         latent_cache = _open_latent_cache(cfg, video, config, model, caches) if caches else {}
         windows.append(EnfoldWindows(video, config, frame_cache=frame_cache, labelled=False, **latent_cache))
     return windows, video_per_batch
+
+
+def _as_tuple(value: str | tuple[str, ...] | list[str] | None) -> tuple[str, ...]:
+    if value is None:
+        return ()
+    return (value,) if isinstance(value, str) else tuple(value)
+
+
+def dataset_roots(cfg: TrainConfig) -> tuple[str, ...]:
+    """The labelled datasets of a run (`--dataset A [B ...]`), each once."""
+    roots = _as_tuple(cfg.dataset)
+    if not roots:
+        raise ValueError("--dataset: at least one dataset is needed")
+    if len(set(roots)) != len(roots):
+        raise ValueError(f"--dataset names a dataset twice: {list(roots)}")
+    return roots
 
 
 def _init_generator_from(model: Enfold, checkpoint: Path) -> None:
