@@ -102,9 +102,16 @@ def test_own_dataset_trains_exports_and_serves(own_dataset, own_config, tmp_path
     with server.start():
         client = WebsocketClientPolicy(host="127.0.0.1", port=server.port)
         assert client.get_server_metadata()["views"] == {"image": [64, 80, 3]}
+        assert client.get_server_metadata()["image_fit"] == "crop"
         request = {"observation/image": observation["views"]["image"], "observation/state": np.zeros(DIM)}
         reply = client.infer({**request, "prompt": TASK, "seed": 3})
+        # a raw camera frame, as the robot sends it: fitted by the server as training fitted the dataset's frames
+        camera = LeRobotDataset(own_dataset).camera_frames("image", 0, [7])[0]
+        raw = client.infer({**request, "observation/image": camera, "prompt": TASK, "seed": 3})
     np.testing.assert_allclose(reply["actions"], chunk, atol=1e-6)
+    policy.reseed(3)
+    fitted = fit_frames(camera[None], 64, 80, "crop")[0]
+    np.testing.assert_allclose(raw["actions"], policy.infer({**observation, "views": {"image": fitted}}), atol=1e-6)
 
 
 def test_bad_configs_are_one_line_errors(own_dataset, own_config, tmp_path, capsys):

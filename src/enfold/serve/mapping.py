@@ -196,10 +196,10 @@ def _image(value: Any, key: str, view: str, shape: tuple[int, int]) -> np.ndarra
         raise RequestError(f"{key!r} (view {view!r}) must be a NumPy uint8 image array, got {type(value).__name__}")
     if value.dtype != np.uint8:
         raise RequestError(f"{key!r} (view {view!r}) must be uint8 (H, W, 3), got dtype {value.dtype}")
-    want = (*shape, 3)
-    if value.ndim not in (3, 4) or value.shape[-3:] != want:
+    if value.ndim not in (3, 4) or value.shape[-1] != 3 or 0 in value.shape:
         raise RequestError(
-            f"{key!r} (view {view!r}) must have shape {want} (or (B, {', '.join(map(str, want))})), got {value.shape}"
+            f"{key!r} (view {view!r}) must be an (H, W, 3) image (or (B, H, W, 3)), got shape {value.shape}; the "
+            f"view is {shape[0]}x{shape[1]}, other sizes are fitted to it as in training"
         )
     return value
 

@@ -9,17 +9,18 @@ it) works against this server unchanged. The protocol:
   loaded and warmed up: the port is bound only then.
 - **first message**: the server sends its metadata, one msgpack map (`PolicyServer.metadata`: views and their
   shapes, state/action sizes, action horizon, the observation mapping, clamping, the message-size limit).
-- **each request**: one binary frame holding a msgpack map (arrays in openpi's msgpack-numpy layout, see `wire`),
-  in either layout of `mapping`: enfold-native ``{"views": {name: image}, "state", "instruction"}``, or flat keys
-  mapped by an `ObservationMapping` (``--obs-map JSON|FILE``), by default openpi's LIBERO keys:
-  ``observation/image`` -> first view, ``observation/wrist_image`` -> second view, ``observation/<view name>`` ->
-  any further view, ``observation/state`` -> state, ``prompt`` -> instruction, ``seed`` -> optional seed. Images
-  are uint8 (H, W, 3) at the preset's view size (the metadata lists them). The reply is one binary frame
-  ``{"actions": float32 (horizon, action_dim), "policy_timing": {"infer_ms", "model_ms"},
+- **each request**: one binary frame holding a msgpack map (arrays in openpi's msgpack-numpy layout, see `wire`), in
+  either layout of `mapping`: enfold-native ``{"views": {name: image}, "state", "instruction"}``, or flat keys mapped
+  by an `ObservationMapping` (``--obs-map JSON|FILE``), by default openpi's LIBERO keys: ``observation/image`` ->
+  first view, ``observation/wrist_image`` -> second view, ``observation/<view name>`` -> any further view,
+  ``observation/state`` -> state, ``prompt`` -> instruction, ``seed`` -> optional seed. Images are uint8 (H, W, 3): at
+  the view's size (the metadata lists them), or any other, which is fitted to it as training fitted the dataset's
+  frames (`enfold.processor`; the metadata's ``image_fit``: resize, or centre-crop then resize). The reply is one
+  binary frame ``{"actions": float32 (horizon, action_dim), "policy_timing": {"infer_ms", "model_ms"},
   "server_timing": {"infer_ms", "queue_ms"[, "prev_total_ms"]}}``: actions in the dataset's units, clamped to its
-  action bounds unless ``--no-clamp-actions``. An integer under the mapping's ``seed`` key restarts the action
-  noise for that request (reproducible remote evaluation); otherwise the server's one noise stream, started at
-  ``--seed`` after warm-up, continues across requests and clients.
+  action bounds unless ``--no-clamp-actions``. An integer under the mapping's ``seed`` key restarts the action noise
+  for that request (reproducible remote evaluation); otherwise the server's one noise stream, started at ``--seed``
+  after warm-up, continues across requests and clients.
 - **errors**: a request that cannot be answered gets one *text* frame, ``"bad request: <what is wrong>"`` (naming
   the key, dtype or shape) or ``"inference failed: <error>"``; openpi's client raises it as
   ``RuntimeError("Error in inference server: ...")``. The connection stays open, the next request is served, and
