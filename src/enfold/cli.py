@@ -38,6 +38,9 @@ def _presets(args: argparse.Namespace) -> int:
     return 0
 
 
+FIT_WORDS = {"crop": "frames centre-cropped to the view's aspect, then scaled", "resize": "frames scaled"}
+
+
 def _config_init(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -60,7 +63,7 @@ def _config_init(args: argparse.Namespace) -> int:
     views = ", ".join(f"{config.data.image_key(v.name)} -> view {v.name!r} {v.height}x{v.width}" for v in config.views)
     data = config.data
     print(
-        f"wrote {output}: {views} (frames {data.image_fit}ped to the view's aspect, then scaled); state "
+        f"wrote {output}: {views} ({FIT_WORDS[data.image_fit]}); state "
         f"{data.state_key!r} ({config.action_head.state_dim}), action {data.action_key!r} "
         f"({config.action_head.action_dim}), {data.fps} fps, instruction {data.instruction!r}; "
         f"train with --config {output}"
