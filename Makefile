@@ -7,7 +7,7 @@ BIN := $(VENV)/bin
 TORCH_CPU ?= torch==2.13.0
 TORCH_PIP_ARGS ?=
 
-.PHONY: setup test demo info lint
+.PHONY: setup test demo info lint interop
 
 setup: $(VENV)/.installed
 
@@ -34,3 +34,10 @@ demo: setup
 
 info: setup
 	$(BIN)/enfold info
+
+# enfold against the real lerobot 0.7.1 (tests/interop), in its own environment outside the clone
+# (scripts/interop_env.sh: ~/.cache/enfold/interop-venv, built when missing: 160 s and 6.7 GB here, torch 2.14.1 from
+# PyPI); not part of `make test`, which must not download lerobot's torch
+interop: setup
+	$(eval INTEROP_VENV := $(shell bash scripts/interop_env.sh))
+	ENFOLD_PYTHON=$(abspath $(BIN)/python) $(INTEROP_VENV)/bin/python -m pytest -q -p no:cacheprovider tests/interop

@@ -12,6 +12,12 @@ from enfold.models.text_encoder import build_text_encoder
 
 INSTRUCTIONS = ["push the puck to the goal", "open the drawer"]
 
+# tests/interop run against the real `lerobot` in its own environment (`make interop`), never in the default run
+try:
+    import lerobot  # noqa: F401
+except ImportError:
+    collect_ignore = ["interop"]
+
 
 @pytest.fixture(scope="session")
 def tiny_config():

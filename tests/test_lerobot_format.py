@@ -240,3 +240,18 @@ def test_sampling_decodes_only_near_the_requested_frames(tmp_path):
     assert frames.shape[0] == 3
     reader = next(iter(ds._videos.readers.values()))
     assert reader.frames_decoded < 20, f"decoded {reader.frames_decoded} frames of 400 for 3"
+
+
+def test_frames_convert_on_pyav_without_the_threads_option(monkeypatch):
+    """PyAV before 16 (lerobot 0.7.1 pins 15.x) has no `threads` option of to_ndarray: the reader drops it."""
+    from enfold.data import video
+
+    class OldFrame:
+        def to_ndarray(self, format, **options):
+            if options:
+                raise TypeError(f"reformat() got an unexpected keyword argument {next(iter(options))!r}")
+            return np.zeros((2, 2, 3), np.uint8)
+
+    monkeypatch.setattr(video, "_RGB_OPTIONS", {"threads": 1})
+    assert video._rgb(OldFrame()).shape == (2, 2, 3)
+    assert video._RGB_OPTIONS == {}

@@ -122,7 +122,7 @@ class VideoReader:
                 t = frame.pts * time_base
                 if t >= first - tolerance:
                     times.append(t)
-                    images.append(frame.to_ndarray(format="rgb24", threads=1))  # fork-safe: no sws threads
+                    images.append(_rgb(frame))
                 if t >= last - 1e-9:
                     break
         except av.error.FFmpegError as err:
@@ -169,3 +169,19 @@ class VideoReaderPool:
 
     def __getstate__(self) -> dict:
         return {"max_open": self.max_open, "readers": OrderedDict(), "pid": -1}  # open files stay in their process
+
+
+_RGB_OPTIONS: dict = {"threads": 1}  # fork-safe: no swscale threads (an option of PyAV >= 16)
+
+
+def _rgb(frame: av.VideoFrame) -> np.ndarray:
+    """A decoded frame as (H, W, 3) uint8 RGB; PyAV before 16 (e.g. lerobot's 15.x) has no `threads` option, and
+    converts on the calling thread anyway."""
+    global _RGB_OPTIONS
+    try:
+        return frame.to_ndarray(format="rgb24", **_RGB_OPTIONS)
+    except TypeError:
+        if not _RGB_OPTIONS:
+            raise
+        _RGB_OPTIONS = {}
+        return frame.to_ndarray(format="rgb24")
