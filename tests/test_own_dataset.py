@@ -190,3 +190,21 @@ def test_several_datasets_train_together_with_combined_stats(own_dataset, own_co
         assert main([*head, str(own_dataset), *extra, "--output", str(tmp_path / "bad")]) == 2
         err = capsys.readouterr().err
         assert expected in err and err.count("\n") == 1, err
+
+
+def test_cache_and_train_vae_take_the_config_file(own_dataset, own_config, tmp_path):
+    """The other commands that build a model read the same file: the VAE stage trains on the config's 64x80 canvas,
+    and the latent cache holds latents of that canvas, which training then reads."""
+    vae = tmp_path / "vae"
+    argv = ["train-vae", "--config", str(own_config), "--dataset", str(own_dataset), "--output", str(vae)]
+    assert main([*argv, "--image-steps", "2", "--image-batch-size", "2", "--steps", "0"]) == 0
+    cache = tmp_path / "cache"
+    argv = ["cache", "--config", str(own_config), "--dataset", str(own_dataset), "--output", str(cache)]
+    assert main([*argv, "--vae", str(vae), "--set", "training.random_shift=0"]) == 0
+    manifest = json.loads(next((cache / "latents").glob("*.json")).read_text())
+    assert manifest["latent_shape"][-2:] == [64 // 8, 80 // 8]
+    run = tmp_path / "run"
+    argv = ["train", "--config", str(own_config), "--dataset", str(own_dataset), "--output", str(run)]
+    argv += ["--vae", str(vae), "--latent-cache", str(cache / "latents")]
+    argv += ["--steps", "1", "--batch-size", "2", "--warmup-steps", "1"]
+    assert main(argv) == 0
