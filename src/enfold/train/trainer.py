@@ -30,11 +30,11 @@ from ..data.windows import (
     FrameCache,
     MixedOrder,
     check_dataset_fits,
-    normalizer_from_dataset,
+    normalizer_from_datasets,
     windows_loader,
 )
 from ..io import write_text_atomic
-from ..models.config import EnfoldConfig, apply_overrides, get_preset
+from ..models.config import EnfoldConfig, resolve_config
 from ..models.enfold import CONTROL, WEIGHTS_NAME, Enfold, EnfoldBatch, check_checkpoint_format
 from .checkpoint import (
     CheckpointError,
@@ -56,9 +56,10 @@ class NonFiniteLossError(RuntimeError):
 
 @dataclass(frozen=True)
 class TrainConfig:
-    dataset: str
+    dataset: str | tuple[str, ...]  # one LeRobot dataset, or several trained together (one config, combined stats)
     output: str
-    preset: str = "tiny"
+    preset: str | None = None  # a named preset (default "tiny"), or
+    config: str | None = None  # a config file (`enfold config init`), not both
     stage: str = "joint"  # or "generator-warmup": the generator alone, video-only, before joint training
     steps: int | None = None  # default: the preset's
     batch_size: int | None = None  # global batch (all processes x accumulation); default: the preset's
@@ -77,9 +78,12 @@ class TrainConfig:
     ema_decay: float | None = None  # EMA of the encoder and action head, used by the control export
     variant: str | None = None  # an ablation of LossConfig.variant
     overrides: tuple[str, ...] = ()  # "dotted.key=value" changes to the preset (models.config.apply_overrides)
-    vae: str | None = None  # a trained VAE directory (the VAE stage's output)
+    vae: str | None = None  # a VAE directory (diffusers AutoencoderKLWan: the VAE stage's output, or Wan 2.1's)
+    encoder_weights: str | None = None  # a DINOv3ViTModel directory (transformers) for the encoder
+    generator_weights: str | None = None  # a CosmosTransformer3DModel directory (diffusers; or a pipeline's)
+    text_encoder: str | None = None  # a transformers or sentence-transformers text model directory
     init_from: str | None = None  # load the generator (and VAE) from an Enfold checkpoint, e.g. the warm-up's
-    latent_cache: str | None = None
+    latent_cache: str | tuple[str, ...] | None = None  # one per dataset, in the same order
     text_cache: str | None = None
     frame_cache: str | None = None
     video_datasets: tuple[str, ...] = ()  # action-free video (G2R and R2G only), mixed into every batch
@@ -104,14 +108,21 @@ class TrainResult:
 
 
 def model_config(cfg: TrainConfig) -> EnfoldConfig:
-    config = apply_overrides(get_preset(cfg.preset), cfg.overrides)
+    config = resolve_config(
+        cfg.preset,
+        cfg.config,
+        cfg.overrides,
+        encoder_weights=cfg.encoder_weights,
+        generator_weights=cfg.generator_weights,
+        vae=cfg.vae,
+        text_encoder=cfg.text_encoder,
+    )
     loss = config.loss
     if cfg.variant:
         loss = dataclasses.replace(loss, variant=cfg.variant)
     if cfg.stage == "generator-warmup":
         loss = dataclasses.replace(loss, variant="video-only")
-    vae = dataclasses.replace(config.vae, pretrained=cfg.vae) if cfg.vae else config.vae
-    return config.replace(loss=loss, vae=vae)
+    return config.replace(loss=loss)
 
 
 def _accelerator(cfg: TrainConfig):
@@ -200,9 +211,9 @@ class _Run:
     config: EnfoldConfig
     accelerator: Any
     run_dir: Path
-    dataset: LeRobotDataset
+    datasets: list[LeRobotDataset]
     normalizer: Normalizer
-    windows: EnfoldWindows
+    windows: torch.utils.data.Dataset  # the labelled windows of every dataset, one after the other
     video_windows: list[EnfoldWindows]  # action-free video, `video_per_batch` windows of each batch
     video_per_batch: int
     model: Enfold  # the unwrapped model (EMA, checkpoints, export)
@@ -252,7 +263,9 @@ def train(cfg: TrainConfig) -> TrainResult:
     control = None
     if run.main:
         unwrapped = run.accelerator.unwrap_model(run.ddp_model)
-        control = export_control(run.run_dir, unwrapped, run.normalizer, run.ema, recorded_env_config(run.dataset))
+        records = [recorded_env_config(d) for d in run.datasets]
+        env_config = records[0] if all(r == records[0] for r in records) else None  # simulators that differ: none
+        control = export_control(run.run_dir, unwrapped, run.normalizer, run.ema, env_config)
     run.accelerator.wait_for_everyone()
     wall = time.perf_counter() - clock["started"]
     return TrainResult(run.run_dir, state.step, first or {}, last, wall, run.last_checkpoint, control)
@@ -314,15 +327,26 @@ def _prepare(cfg: TrainConfig) -> _Run:
     per_rank = global_batch // (world * cfg.grad_accum)
     torch.manual_seed(cfg.seed + rank)
 
-    dataset = LeRobotDataset(cfg.dataset)
-    check_dataset_fits(dataset, config)  # before building a model that may have billions of parameters
-    normalizer = (
-        Normalizer.load(checkpoints[-1] / "norm_stats.json") if cfg.resume else normalizer_from_dataset(dataset, config)
-    )
+    roots = dataset_roots(cfg)
+    datasets = [LeRobotDataset(root) for root in roots]
+    for dataset in datasets:
+        check_dataset_fits(dataset, config)  # before building a model that may have billions of parameters
+    rates = {str(d.root): d.fps for d in datasets}
+    if len(set(rates.values())) > 1:
+        raise DatasetError(f"datasets of different frame rates {rates}: horizons and strides count frames")
+    dataset = datasets[0]
+    latent_caches = _as_tuple(cfg.latent_cache)
+    if latent_caches and len(latent_caches) != len(datasets):
+        raise ValueError(f"--latent-cache: {len(latent_caches)} caches for {len(datasets)} datasets (one each)")
+    if cfg.resume:
+        normalizer = Normalizer.load(checkpoints[-1] / "norm_stats.json")
+    else:
+        normalizer = normalizer_from_datasets(datasets, config)  # combined over every dataset of the run
+    from ..models.text_encoder import build_text_encoder, check_text_source
+
+    check_text_source(config.text)  # before the model is built: a text model of other widths is named now
     text_encoder = None
     if cfg.text_cache:
-        from ..models.text_encoder import build_text_encoder
-
         text_encoder = build_text_encoder(config.text, accelerator.device, cache_dir=cfg.text_cache)
     with torch.device(accelerator.device):
         model = Enfold(config, text_encoder=text_encoder)
@@ -330,18 +354,22 @@ def _prepare(cfg: TrainConfig) -> _Run:
         _init_generator_from(model, Path(cfg.init_from))
     if cfg.gradient_checkpointing:
         model.enable_gradient_checkpointing()
-    frame_cache = FrameCache(dataset, config, cfg.frame_cache) if cfg.frame_cache else None
-    latent_cache = _open_latent_cache(cfg, dataset, config, model)
-    if latent_cache and config.training.random_shift:
+    parts = []
+    for i, each in enumerate(datasets):
+        frame_cache = FrameCache(each, config, cfg.frame_cache) if cfg.frame_cache else None
+        latent_cache = _open_latent_cache(cfg, each, config, model, latent_caches[i] if latent_caches else None)
+        parts.append(EnfoldWindows(each, config, normalizer, frame_cache=frame_cache, **latent_cache))
+    windows = parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
+    if latent_caches and config.training.random_shift:
         warnings.warn(
             "training.random_shift over a latent cache shifts only the encoder's frames: the teacher's clip stays "
             "unshifted (on the embedded benchmark this cost Enfold 9 points; README, 'The recipe')",
             stacklevel=2,
         )
-    windows = EnfoldWindows(dataset, config, normalizer, frame_cache=frame_cache, **latent_cache)
     video_windows, video_per_batch = _video_windows(cfg, config, dataset, model, per_rank)
     if EpochOrder.batches_per_epoch(len(windows), world, per_rank - video_per_batch) == 0:
-        raise DatasetError(f"{cfg.dataset}: {len(windows)} windows cannot fill one batch of {global_batch}")
+        where = " + ".join(map(str, roots))
+        raise DatasetError(f"{where}: {len(windows)} windows cannot fill one batch of {global_batch}")
     if cfg.stage == "generator-warmup":  # the generator alone trains; nothing else runs (DDP sees no idle weights)
         for name, module in model.named_children():
             module.requires_grad_(name == "generator")
@@ -382,7 +410,7 @@ def _prepare(cfg: TrainConfig) -> _Run:
             json.dumps({"train": dataclasses.asdict(cfg), "model": config.to_dict()}, indent=2) + "\n",
         )
     return _Run(
-        cfg, config, accelerator, run_dir, dataset, normalizer, windows, video_windows, video_per_batch, model,
+        cfg, config, accelerator, run_dir, datasets, normalizer, windows, video_windows, video_per_batch, model,
         ddp_model, parameters, optimizer, scheduler, ema, state, total_steps, global_batch, per_rank,
         checkpoints[-1] if checkpoints else None,
     )  # fmt: skip
@@ -456,7 +484,6 @@ def _open_latent_cache(
     cfg: TrainConfig, dataset: LeRobotDataset, config: EnfoldConfig, model: Enfold, path: str | None = None
 ) -> dict:
     """The precomputed latents, refused if the dataset, the clip geometry or the VAE changed since."""
-    path = path or cfg.latent_cache
     if not path:
         return {}
     if not config.uses_generator:
@@ -500,7 +527,7 @@ def _video_windows(
         check_dataset_fits(video, config, labelled=False)
         if video.info.get("fps") != dataset.info.get("fps"):
             raise DatasetError(
-                f"{root}: {video.info.get('fps')} fps, the labelled dataset {cfg.dataset} {dataset.info.get('fps')}: "
+                f"{root}: {video.info.get('fps')} fps, the labelled dataset {dataset.root} {dataset.info.get('fps')}: "
                 "the future clip's stride counts frames, so both must have the same rate"
             )
         frame_cache = FrameCache(video, config, cfg.frame_cache) if cfg.frame_cache else None
@@ -508,6 +535,22 @@ def _video_windows(
         latent_cache = _open_latent_cache(cfg, video, config, model, caches) if caches else {}
         windows.append(EnfoldWindows(video, config, frame_cache=frame_cache, labelled=False, **latent_cache))
     return windows, video_per_batch
+
+
+def _as_tuple(value: str | tuple[str, ...] | list[str] | None) -> tuple[str, ...]:
+    if value is None:
+        return ()
+    return (value,) if isinstance(value, str) else tuple(value)
+
+
+def dataset_roots(cfg: TrainConfig) -> tuple[str, ...]:
+    """The labelled datasets of a run (`--dataset A [B ...]`), each once."""
+    roots = _as_tuple(cfg.dataset)
+    if not roots:
+        raise ValueError("--dataset: at least one dataset is needed")
+    if len(set(roots)) != len(roots):
+        raise ValueError(f"--dataset names a dataset twice: {list(roots)}")
+    return roots
 
 
 def _init_generator_from(model: Enfold, checkpoint: Path) -> None:

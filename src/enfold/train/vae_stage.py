@@ -45,8 +45,8 @@ from ..data.lerobot import LeRobotDataset
 from ..data.windows import EnfoldWindows, ForkSafeDataLoader
 from ..io import atomic_directory
 from ..models.config import EnfoldConfig, ViewLayout, get_preset
-from ..models.enfold import compose_canvas
 from ..models.vae import load_wan_vae, wan_vae
+from ..processor import compose_canvas
 
 REPORT_NAME = "vae_stage.json"
 HOLDOUT_FRACTION = 0.05  # episodes kept out of training for the PSNR check
