@@ -457,8 +457,15 @@ class Enfold(nn.Module):
 
     # --- checkpoints ----------------------------------------------------------------------------------------------
 
-    def save_pretrained(self, directory: str | Path, components: Iterable[str] | None = None) -> Path:
-        """config.json + model.safetensors holding `components` (all built ones by default; CONTROL for export)."""
+    def save_pretrained(
+        self,
+        directory: str | Path,
+        components: Iterable[str] | None = None,
+        state_dict: Mapping[str, torch.Tensor] | None = None,
+    ) -> Path:
+        """config.json + model.safetensors holding `components` (all built ones by default; CONTROL for export).
+
+        `state_dict`: the weights to write instead of `self.state_dict()` (a sharded model's gathered ones)."""
         components = tuple(components or self.components)
         missing = set(components) - set(self.components)
         if missing:
@@ -466,7 +473,8 @@ class Enfold(nn.Module):
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         self.config.save(directory / CONFIG_NAME)
-        state = {k: v.detach().contiguous() for k, v in self.state_dict().items() if k.split(".")[0] in components}
+        state_dict = self.state_dict() if state_dict is None else state_dict
+        state = {k: v.detach().contiguous() for k, v in state_dict.items() if k.split(".")[0] in components}
         save_file(
             state,
             directory / WEIGHTS_NAME,

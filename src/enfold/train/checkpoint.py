@@ -15,6 +15,7 @@ import json
 import random
 import re
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -106,17 +107,22 @@ def save_checkpoint(
     state: TrainingState,
     ema: dict[str, torch.Tensor] | None = None,
     keep_last: int = 3,
+    model_state: dict[str, torch.Tensor] | None = None,
+    optimizer_state: dict[str, Any] | None = None,
 ) -> Path:
+    """`model_state`/`optimizer_state`: the full states where `model`/`optimizer` hold shards (FSDP gathers them)."""
     run_dir = Path(run_dir)
     final = step_dir(run_dir, state.step)
     try:
         # the same step saved again (a resumed run) replaces it whole
         with atomic_directory(final, replace=True) as tmp:
-            model.save_pretrained(tmp)
+            model.save_pretrained(tmp, state_dict=model_state)
             normalizer.save(tmp / "norm_stats.json")
             training = tmp / STATE_DIR
             training.mkdir()
-            torch.save(optimizer.state_dict(), training / "optimizer.pt")
+            torch.save(
+                optimizer.state_dict() if optimizer_state is None else optimizer_state, training / "optimizer.pt"
+            )
             torch.save(scheduler.state_dict(), training / "scheduler.pt")
             _save_rng(training)
             if ema is not None:
@@ -132,15 +138,23 @@ def save_checkpoint(
 
 
 def load_training_state(
-    checkpoint: Path, model: Enfold, optimizer: torch.optim.Optimizer, scheduler: Any
+    checkpoint: Path,
+    model: Enfold,
+    optimizer: torch.optim.Optimizer,
+    scheduler: Any,
+    load_model: Callable[[dict[str, torch.Tensor]], None] | None = None,
+    load_optimizer: Callable[[dict[str, Any]], None] | None = None,
 ) -> tuple[TrainingState, dict[str, torch.Tensor] | None]:
-    """Restore weights, optimizer, scheduler and RNG in place from `checkpoint`; returns its state and EMA."""
+    """Restore weights, optimizer, scheduler and RNG in place from `checkpoint`; returns its state and EMA.
+
+    `load_model`/`load_optimizer` take the saved full states where the model is sharded (FSDP)."""
     training = checkpoint / STATE_DIR
     try:
         check_checkpoint_format(checkpoint / WEIGHTS_NAME)
         weights = load_file(checkpoint / WEIGHTS_NAME)
-        model.load_state_dict({k: v for k, v in weights.items() if k.split(".")[0] in model.components})
-        optimizer.load_state_dict(torch.load(training / "optimizer.pt", weights_only=True))
+        weights = {k: v for k, v in weights.items() if k.split(".")[0] in model.components}
+        (load_model or model.load_state_dict)(weights)
+        (load_optimizer or optimizer.load_state_dict)(torch.load(training / "optimizer.pt", weights_only=True))
         scheduler.load_state_dict(torch.load(training / "scheduler.pt", weights_only=True))
         _load_rng(training)
         state = TrainingState(**json.loads((training / "state.json").read_text()))
@@ -165,21 +179,27 @@ def export_control(
     normalizer: Normalizer,
     ema: dict[str, torch.Tensor] | None = None,
     env_config: dict[str, Any] | None = None,
+    state_dict: dict[str, torch.Tensor] | None = None,
 ) -> Path:
     """RUN_DIR/control: encoder + action head (EMA weights where kept) + stats, replaced atomically.
 
     ``env_config`` ({"benchmark": ..., "config": ...}, from a simulated dataset's collection record) tells
-    evaluation how the training images were rendered (camera, field of view), so it renders the same ones."""
+    evaluation how the training images were rendered (camera, field of view), so it renders the same ones.
+    ``state_dict``: the model's full weights where ``model`` holds shards (FSDP gathers them); EMA replaces them."""
     run_dir = Path(run_dir)
     with atomic_directory(run_dir / CONTROL_DIR, replace=True) as tmp:
-        if ema is not None:
+        if state_dict is not None:
+            averaged = {k: ema[k].to(v.dtype) for k, v in state_dict.items() if k in ema} if ema is not None else {}
+            model.save_pretrained(tmp, components=CONTROL, state_dict={**state_dict, **averaged})
+        elif ema is not None:
             backup = {k: v.detach().clone() for k, v in model.state_dict().items() if k in ema}
             model.load_state_dict(ema, strict=False)
-        try:
-            model.save_pretrained(tmp, components=CONTROL)
-        finally:
-            if ema is not None:
+            try:
+                model.save_pretrained(tmp, components=CONTROL)
+            finally:
                 model.load_state_dict(backup, strict=False)
+        else:
+            model.save_pretrained(tmp, components=CONTROL)
         normalizer.save(tmp / "norm_stats.json")
         if env_config is not None:
             (tmp / ENV_CONFIG_NAME).write_text(json.dumps(env_config, indent=2) + "\n")
