@@ -1,4 +1,5 @@
-"""enfold train: exact resume, checkpoints that survive SIGKILL and a full disk, non-finite losses, 2-process DDP."""
+"""enfold train: exact resume, checkpoints that survive SIGKILL and a full disk, non-finite losses, 2-process DDP
+and FSDP (FSDP2 on CPU over gloo)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import textwrap
 import time
 import warnings
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -252,9 +254,137 @@ def test_metrics_survive_a_torn_line_and_a_fresh_run_starts_them_afresh(tmp_path
     assert read_metrics(tmp_path) == []
 
 
-def test_fsdp_is_refused_where_accelerate_would_silently_run_ddp(dataset, tmp_path):
-    # accelerate 1.16 turns FSDP on only across GPUs/accelerators: on CPU (one process here; MULTI_CPU under
-    # torchrun, checked by hand) it would drop the plugin without a word and train DDP
-    with pytest.raises(ValueError, match=r"--distributed fsdp: accelerate runs this as NO, not FSDP"):
+def test_fsdp_in_one_process_is_refused(dataset, tmp_path):
+    with pytest.raises(ValueError, match=r"--distributed fsdp shards across processes: launch several"):
         train(_config(dataset, tmp_path / "fsdp", distributed="fsdp"))
     assert not (tmp_path / "fsdp" / "checkpoints").exists()
+
+
+FSDP_ARGS = dict(steps=4, save_every=2, keep_last=4, ema_decay=0.5)  # EMA: large steps, so a sharding error shows
+
+
+def _torchrun_train(dataset, run, *extra):
+    """`enfold train` of the tiny preset in 2 processes on CPU (gloo), FSDP2, global batch 4 (2 per process)."""
+    torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
+    command = [torchrun, "--standalone", "--nproc_per_node", "2", "-m", "enfold.cli", "train", "--dataset", dataset,
+               "--output", str(run), "--batch-size", "4", "--warmup-steps", "2", "--learning-rate", "1e-3",
+               "--log-every", "1", "--distributed", "fsdp", "--steps", str(FSDP_ARGS["steps"]),
+               "--save-every", str(FSDP_ARGS["save_every"]), "--keep-last", str(FSDP_ARGS["keep_last"]),
+               "--ema-decay", str(FSDP_ARGS["ema_decay"]), *extra]  # fmt: skip
+    done = subprocess.run(
+        command, capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    return done
+
+
+@pytest.fixture(scope="module")
+def fsdp_run(dataset, tmp_path_factory):
+    run = tmp_path_factory.mktemp("fsdp") / "full"
+    _torchrun_train(dataset, run)
+    return run
+
+
+def _max_difference(a, b):
+    assert a.keys() == b.keys()
+    return max(float((a[k].float() - b[k].float()).abs().max()) for k in a)
+
+
+def test_fsdp_in_two_processes_trains_as_one_process_on_the_same_batches(dataset, fsdp_run, tmp_path, monkeypatch):
+    """2-process FSDP against 1 process with 2 accumulation steps, micro-batch m drawing rank m's windows and noise.
+
+    A plain 1-process run of the same global batch cannot match: the data order gives rank r windows r, r + 2, ...
+    of each epoch's permutation and each rank draws its own noise (seeded by rank), so the samples differ. Emulated,
+    the gradient is the same mean over the same 4 samples, only summed in another order (allreduce/reduce-scatter
+    against accumulation), hence a tolerance rather than equality."""
+    from enfold.models.enfold import Enfold as EnfoldModel
+    from enfold.policy import ControlPolicy
+    from enfold.train import trainer
+
+    order = trainer.EpochOrder
+
+    class Interleaved(order):  # rank 0's batch, rank 1's batch, rank 0's next one, ...
+        def __iter__(self):
+            ranks = [list(order(self.size, self.seed, self.epoch, r, 2, self.batch)) for r in (0, 1)]
+            b = self.batch
+            merged = [i for k in range(0, min(map(len, ranks)), b) for r in ranks for i in r[k : k + b]]
+            return iter(merged[self.skip * b :])
+
+        def __len__(self):
+            return len(list(iter(self)))
+
+    step_generator, compute_losses, micro_losses = trainer._step_generator, EnfoldModel.compute_losses, []
+
+    def recorded(self, *args, **kwargs):
+        losses = compute_losses(self, *args, **kwargs)
+        micro_losses.append({k: float(getattr(losses, k).detach()) for k in ("total", "g2r", "r2g", "action")})
+        return losses
+
+    monkeypatch.setattr(trainer, "EpochOrder", Interleaved)
+    monkeypatch.setattr(
+        trainer, "_step_generator", lambda seed, step, micro, rank: step_generator(seed, step, 0, micro)
+    )
+    monkeypatch.setattr(EnfoldModel, "compute_losses", recorded)
+    single = tmp_path / "single"
+    train(_config(dataset, single, grad_accum=2, **FSDP_ARGS))
+    monkeypatch.undo()
+
+    # the logged losses of the FSDP run are rank 0's: those of the emulation's first micro-batch of each step
+    # (measured: 9e-8 relative at most)
+    logged = read_metrics(fsdp_run)
+    assert [r["step"] for r in logged] == [1, 2, 3, 4]
+    for record, mine in zip(logged, micro_losses[::2], strict=True):
+        for key, value in mine.items():
+            assert record[f"loss/{key}"] == pytest.approx(value, rel=1e-5, abs=1e-7), (record["step"], key)
+    assert _max_difference(_weights(fsdp_run, 4), _weights(single, 4)) <= 1e-6  # measured: 7e-8
+    state = json.loads((fsdp_run / "checkpoints/step-000004/training_state/state.json").read_text())
+    assert state["world_size"] == 2 and state["samples_seen"] == 16
+    # the FSDP checkpoint is the single-process format: full weights, the optimizer by parameter index, full EMA
+    optimizer = torch.load(fsdp_run / "checkpoints/step-000004/training_state/optimizer.pt", weights_only=True)
+    reference = torch.load(single / "checkpoints/step-000004/training_state/optimizer.pt", weights_only=True)
+    assert (
+        optimizer["param_groups"] == reference["param_groups"]
+        and optimizer["state"].keys() == reference["state"].keys()
+    )
+    ema = load_file(fsdp_run / "checkpoints/step-000004/training_state/ema.safetensors")
+    assert _max_difference(ema, load_file(single / "checkpoints/step-000004/training_state/ema.safetensors")) <= 1e-6
+    # the control export (EMA weights) loads in this one process and acts as the emulation's does
+    control = load_file(fsdp_run / "control/model.safetensors")
+    assert control.keys() == ema.keys() and all(torch.equal(control[k].float(), ema[k]) for k in ema)
+    policy, same = ControlPolicy.load(fsdp_run / "control"), ControlPolicy.load(single / "control")
+    rng = np.random.default_rng(0)
+    observation = {
+        "views": {n: rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for n, (h, w) in policy.view_shapes.items()},
+        "state": rng.normal(size=policy.state_dim).astype(np.float32),
+        "instruction": "push the puck to the goal",
+    }
+    actions = policy.infer(observation)
+    assert actions.shape == (policy.horizon, policy.action_dim) and np.isfinite(actions).all()
+    assert np.allclose(actions, same.infer(observation), atol=1e-5)  # measured: 2e-7
+
+
+def test_fsdp_resumes_its_checkpoint_to_the_uninterrupted_run(dataset, fsdp_run, tmp_path):
+    split = tmp_path / "split"
+    _torchrun_train(dataset, split, "--stop-after", "2")
+    assert [p.name for p in list_checkpoints(split)] == ["step-000002"]
+    _torchrun_train(dataset, split, "--resume")
+    assert [r["step"] for r in read_metrics(split)] == [1, 2, 3, 4]
+    assert _max_difference(_weights(fsdp_run, 4), _weights(split, 4)) <= 1e-6
+    for name in ("ema.safetensors",):
+        a, b = (load_file(r / "checkpoints/step-000004/training_state" / name) for r in (fsdp_run, split))
+        assert _max_difference(a, b) <= 1e-6
+    a, b = (torch.load(r / "checkpoints/step-000004/training_state/optimizer.pt", weights_only=True)
+            for r in (fsdp_run, split))  # fmt: skip
+    assert (
+        _max_difference(
+            {f"{i}.{k}": v for i, s in a["state"].items() for k, v in s.items()},
+            {f"{i}.{k}": v for i, s in b["state"].items() for k, v in s.items()},
+        )
+        <= 1e-6
+    )
+    assert (
+        _max_difference(
+            load_file(fsdp_run / "control/model.safetensors"), load_file(split / "control/model.safetensors")
+        )
+        <= 1e-6
+    )

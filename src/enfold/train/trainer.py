@@ -122,40 +122,22 @@ def _accelerator(cfg: TrainConfig):
     if precision == "auto":
         precision = "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "fp32"
     kwargs = {"mixed_precision": "bf16" if precision == "bf16" else "no"}
-    if cfg.distributed == "fsdp":
-        from accelerate import FullyShardedDataParallelPlugin
-        from diffusers.models.transformers.transformer_cosmos import CosmosTransformerBlock
-        from transformers.models.dinov3_vit.modeling_dinov3_vit import DINOv3ViTLayer
-
-        from ..models.layers import HeadBlock
-
-        kwargs["fsdp_plugin"] = FullyShardedDataParallelPlugin(
-            auto_wrap_policy="transformer_based_wrap",
-            transformer_cls_names_to_wrap=[
-                DINOv3ViTLayer.__name__,
-                CosmosTransformerBlock.__name__,
-                HeadBlock.__name__,
-            ],
-            use_orig_params=True,  # frozen VAE and trainable blocks in one model
-        )
-    elif cfg.distributed != "ddp":
+    if cfg.distributed not in ("ddp", "fsdp"):
         raise ValueError(f"distributed must be 'ddp' or 'fsdp', got {cfg.distributed!r}")
-    # cpu=True lets torchrun/accelerate launch form a gloo process group on machines without CUDA
+    # cpu=True lets torchrun/accelerate launch form a gloo process group on machines without CUDA. FSDP is not
+    # accelerate's plugin (1.16 shards only across GPUs; on CPU it would silently train DDP) but FSDP2 applied by
+    # the trainer (train/fsdp.py) on CPU and GPU alike; accelerate keeps the process group, autocast and backward.
     accelerator = Accelerator(
         kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=False)],
         cpu=not torch.cuda.is_available(),
         **kwargs,
     )
-    if cfg.distributed == "fsdp":
-        from accelerate.utils import DistributedType
-
-        if accelerator.distributed_type != DistributedType.FSDP:
-            # accelerate turns FSDP on only for accelerator backends (its AcceleratorState leaves MULTI_CPU and
-            # single-process runs as they are): the plugin would be dropped without a word and the run be DDP
-            raise ValueError(
-                f"--distributed fsdp: accelerate runs this as {accelerator.distributed_type.value}, not FSDP (it "
-                "shards only across GPUs/accelerators, never on CPU or in one process); use --distributed ddp here"
-            )
+    if cfg.distributed == "fsdp" and accelerator.num_processes < 2:
+        # FSDP shards the weights across processes: in one there is nothing to shard (and no process group)
+        raise ValueError(
+            "--distributed fsdp shards across processes: launch several (torchrun --nproc_per_node N ...), "
+            "or use --distributed ddp in one process"
+        )
     return accelerator
 
 
@@ -206,7 +188,7 @@ class _Run:
     video_windows: list[EnfoldWindows]  # action-free video, `video_per_batch` windows of each batch
     video_per_batch: int
     model: Enfold  # the unwrapped model (EMA, checkpoints, export)
-    ddp_model: Any  # what accelerate prepared (DDP/FSDP wrapper, or the model itself)
+    ddp_model: Any  # what accelerate prepared (DDP wrapper, or the model itself; FSDP: the sharded model itself)
     parameters: list[torch.nn.Parameter]
     optimizer: Any
     scheduler: Any
@@ -220,6 +202,10 @@ class _Run:
     @property
     def main(self) -> bool:
         return self.accelerator.is_main_process
+
+    @property
+    def fsdp(self) -> bool:
+        return self.cfg.distributed == "fsdp"
 
 
 def train(cfg: TrainConfig) -> TrainResult:
@@ -250,9 +236,12 @@ def train(cfg: TrainConfig) -> TrainResult:
         if logger:
             logger.close()
     control = None
+    full = _gathered(run, optimizer=False)  # FSDP: every process takes part in gathering the weights
     if run.main:
         unwrapped = run.accelerator.unwrap_model(run.ddp_model)
-        control = export_control(run.run_dir, unwrapped, run.normalizer, run.ema, recorded_env_config(run.dataset))
+        ema, weights = (full["ema"], full["model"]) if full else (run.ema, None)
+        env = recorded_env_config(run.dataset)
+        control = export_control(run.run_dir, unwrapped, run.normalizer, ema, env, state_dict=weights)
     run.accelerator.wait_for_everyone()
     wall = time.perf_counter() - clock["started"]
     return TrainResult(run.run_dir, state.step, first or {}, last, wall, run.last_checkpoint, control)
@@ -265,7 +254,11 @@ def train_step(run: _Run, stream: Iterator[EnfoldBatch]) -> dict[str, float]:
     sums = dict.fromkeys(("total", *LOSS_KEYS), 0.0)
     for micro in range(cfg.grad_accum):
         batch = next(stream)
-        sync = contextlib.nullcontext() if micro == cfg.grad_accum - 1 else accelerator.no_sync(run.ddp_model)
+        if run.fsdp:  # FSDP2: gradients of earlier micro-batches accumulate unsharded, reduced with the last one's
+            run.ddp_model.set_requires_gradient_sync(micro == cfg.grad_accum - 1)
+            sync = contextlib.nullcontext()
+        else:
+            sync = contextlib.nullcontext() if micro == cfg.grad_accum - 1 else accelerator.no_sync(run.ddp_model)
         with sync, accelerator.autocast():
             noise = _step_generator(cfg.seed, state.step, micro, accelerator.process_index)
             batch = random_shift(batch, run.config.training.random_shift, noise)
@@ -275,7 +268,7 @@ def train_step(run: _Run, stream: Iterator[EnfoldBatch]) -> dict[str, float]:
         for key in sums:
             sums[key] += float(getattr(losses, key).detach()) / cfg.grad_accum
         state.batches_in_epoch += 1
-    accelerator.clip_grad_norm_(run.parameters, cfg.max_grad_norm)
+    accelerator.clip_grad_norm_(run.parameters, cfg.max_grad_norm)  # FSDP: DTensor grads, the norm of the whole
     run.optimizer.step()
     run.scheduler.step()
     run.optimizer.zero_grad(set_to_none=True)
@@ -283,7 +276,7 @@ def train_step(run: _Run, stream: Iterator[EnfoldBatch]) -> dict[str, float]:
     state.samples_seen += run.global_batch
     if run.ema is not None:
         with torch.no_grad():
-            for key, value in run.model.state_dict().items():
+            for key, value in run.model.state_dict().items():  # FSDP: this rank's shards of both
                 if key in run.ema:
                     run.ema[key].lerp_(value.float(), 1.0 - cfg.ema_decay)
     return sums
@@ -345,6 +338,10 @@ def _prepare(cfg: TrainConfig) -> _Run:
     if cfg.stage == "generator-warmup":  # the generator alone trains; nothing else runs (DDP sees no idle weights)
         for name, module in model.named_children():
             module.requires_grad_(name == "generator")
+    if cfg.distributed == "fsdp":
+        from . import fsdp
+
+        fsdp.shard(model, accelerator.device)  # before the optimizer: the parameters become DTensor shards
     parameters = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(
         parameters,
@@ -366,15 +363,25 @@ def _prepare(cfg: TrainConfig) -> _Run:
 
     state = TrainingState(step=0, epoch=0, batches_in_epoch=0, samples_seen=0, seed=cfg.seed, world_size=world)
     if cfg.resume:
-        state, saved_ema = load_training_state(checkpoints[-1], model, optimizer, scheduler)
+        loaders = {}
+        if cfg.distributed == "fsdp":  # the full saved states on every rank, each keeping its shard
+            loaders = dict(
+                load_model=lambda weights: fsdp.load_model_state(model, weights),
+                load_optimizer=lambda saved: fsdp.load_optimizer_state(model, optimizer, saved),
+            )
+        state, saved_ema = load_training_state(checkpoints[-1], model, optimizer, scheduler, **loaders)
         if state.world_size != world:
             raise CheckpointError(
                 f"{checkpoints[-1]} was written by {state.world_size} processes; resume it with "
                 f"the same number (got {world}) so the data order continues exactly"
             )
-        ema = saved_ema if saved_ema is not None else ema
+        if saved_ema is not None:
+            ema = fsdp.like(ema, saved_ema) if cfg.distributed == "fsdp" else saved_ema
     model.train()
-    ddp_model, optimizer = accelerator.prepare(model, optimizer)
+    if cfg.distributed == "fsdp":
+        ddp_model = model  # sharded in place; accelerate wraps neither the model nor the optimizer
+    else:
+        ddp_model, optimizer = accelerator.prepare(model, optimizer)
     if accelerator.is_main_process:
         run_dir.mkdir(parents=True, exist_ok=True)
         write_text_atomic(
@@ -439,15 +446,31 @@ def _log(run: _Run, window: list[dict[str, float]], clock: dict[str, float], bar
     clock["logged"], clock["samples"] = now, state.samples_seen
 
 
+def _gathered(run: _Run, optimizer: bool = True) -> dict[str, Any] | None:
+    """FSDP: the full weights (and optimizer state) on the main process, the full EMA; None without FSDP.
+    A collective: every process must call it."""
+    if not run.fsdp:
+        return None
+    from . import fsdp
+
+    return {
+        "model": fsdp.full_model_state(run.model),
+        "optimizer": fsdp.full_optimizer_state(run.model, run.optimizer) if optimizer else None,
+        "ema": fsdp.full_tensors(run.ema) if run.ema is not None else None,
+    }
+
+
 def _save(run: _Run) -> None:
-    """An atomic checkpoint of the main process (every process waits for it)."""
+    """An atomic checkpoint of the main process (every process waits for it; FSDP: gathers the shards first)."""
     accelerator = run.accelerator
     accelerator.wait_for_everyone()
+    full = _gathered(run)
     if run.main:
         optimizer = run.optimizer.optimizer if hasattr(run.optimizer, "optimizer") else run.optimizer
+        extra = dict(model_state=full["model"], optimizer_state=full["optimizer"]) if full else {}
         run.last_checkpoint = save_checkpoint(
             run.run_dir, accelerator.unwrap_model(run.ddp_model), run.normalizer, optimizer, run.scheduler, run.state,
-            run.ema, run.cfg.keep_last,
+            full["ema"] if full else run.ema, run.cfg.keep_last, **extra,
         )  # fmt: skip
     accelerator.wait_for_everyone()
 
