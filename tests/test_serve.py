@@ -391,12 +391,12 @@ def test_rate_and_log_limits_on_a_flooding_connection(control_dir, caplog):
     policy = ControlPolicy.load(control_dir)
     with (
         caplog.at_level("WARNING", logger="enfold.serve.server"),
-        PolicyServer(policy, port=0, warmup_steps=0, rate_limit=20, rate_burst=2, log_rate=5) as server,
+        PolicyServer(policy, port=0, warmup_steps=0, rate_limit=5, rate_burst=2, log_rate=5) as server,
     ):
         with connect(f"ws://127.0.0.1:{server.port}") as flood:
             flood.recv()  # metadata
             started = time.perf_counter()
-            for _ in range(12):  # bad frames, back to back: answered at 20 a second after a burst of 2
+            for _ in range(12):  # bad frames, back to back: answered at 5 a second after a burst of 2 (2 s, well above one inference)
                 flood.send(b"\xc1")
                 assert flood.recv().startswith("bad request: ")
             flooded_s = time.perf_counter() - started
@@ -404,7 +404,7 @@ def test_rate_and_log_limits_on_a_flooding_connection(control_dir, caplog):
         started = time.perf_counter()
         assert polite.infer(libero_observation(1))["actions"].shape[0] == policy.config.temporal.action_horizon
         polite_s = time.perf_counter() - started
-    assert flooded_s >= (12 - 2) / 20 * 0.95, flooded_s
+    assert flooded_s >= (12 - 2) / 5 * 0.95, flooded_s
     assert polite_s < flooded_s
     refused = [r for r in caplog.records if "refused" in r.getMessage()]
     assert len(refused) == 5  # the other 7 warnings about this client are held back
