@@ -40,4 +40,5 @@ info: setup
 # PyPI); not part of `make test`, which must not download lerobot's torch
 interop: setup
 	$(eval INTEROP_VENV := $(shell bash scripts/interop_env.sh))
-	ENFOLD_PYTHON=$(abspath $(BIN)/python) $(INTEROP_VENV)/bin/python -m pytest -q -p no:cacheprovider tests/interop
+	ENFOLD_PYTHON=$(abspath $(BIN)/python) PYTHONPATH=$(abspath src):$(abspath plugins/lerobot_policy_enfold/src) \
+		$(INTEROP_VENV)/bin/python -m pytest -q -p no:cacheprovider tests/interop

@@ -42,7 +42,8 @@ mkdir -p "$(dirname "$VENV")"
 # (enfold's own pins, numpy < 2 for MetaWorld among them, are not installed here: lerobot needs numpy >= 2; the
 # MetaWorld dataset of the tests is collected by the main environment)
 "$VENV/bin/python" -m pip install --quiet "$PINS" $EXTRA
-# enfold from this clone, without its dependency pins
+# enfold from this clone, without its dependency pins (`make interop` also puts the calling clone's src/ and the
+# plugin's first on PYTHONPATH, so a venv built by another clone tests this one's code)
 "$VENV/bin/python" -m pip install --quiet --no-deps -e "$ROOT"
 # the LeRobot policy plugin over enfold's control export (plugins/lerobot_policy_enfold)
 "$VENV/bin/python" -m pip install --quiet --no-deps -e "$ROOT/plugins/lerobot_policy_enfold"

@@ -396,7 +396,7 @@ def test_rate_and_log_limits_on_a_flooding_connection(control_dir, caplog):
         with connect(f"ws://127.0.0.1:{server.port}") as flood:
             flood.recv()  # metadata
             started = time.perf_counter()
-            for _ in range(12):  # bad frames, back to back: answered at 5 a second after a burst of 2 (2 s, well above one inference)
+            for _ in range(12):  # bad frames back to back: 5 a second after a burst of 2 (2 s, above one inference)
                 flood.send(b"\xc1")
                 assert flood.recv().startswith("bad request: ")
             flooded_s = time.perf_counter() - started
