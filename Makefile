@@ -24,8 +24,10 @@ lint: setup
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
 
+# two test processes of one thread each: 2-core CI in ~7 minutes instead of ~9 with one 2-thread process
+TEST_WORKERS ?= 2
 test: lint
-	$(BIN)/python -m pytest -q
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS)
 
 # the main job: the embedded MetaWorld benchmark end to end (about 20 minutes on 2 CPU cores); DEMO_ARGS for flags
 DEMO_ARGS ?=

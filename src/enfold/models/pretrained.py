@@ -8,6 +8,17 @@ from pathlib import Path
 from typing import Any
 
 
+def read_config_json(path: Path, what: str, expected: str) -> dict[str, Any]:
+    """`path/config.json` as a dict; a missing or malformed file is an error naming it and what was expected."""
+    config_file = path / "config.json"
+    if not config_file.is_file():
+        raise FileNotFoundError(f"{what} weights: {path} has no config.json (expected {expected})")
+    try:
+        return json.loads(config_file.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{what} weights: {config_file} is not valid JSON ({err})") from err
+
+
 def load_checked(
     model_class: Any,
     path: str | Path,
@@ -28,15 +39,7 @@ def load_checked(
     path = Path(path).expanduser()
     if subfolder and (path / subfolder / "config.json").is_file():
         path = path / subfolder
-    config_file = path / "config.json"
-    if not config_file.is_file():
-        raise FileNotFoundError(
-            f"{what} weights: {path} has no config.json (expected a {model_class.__name__} directory)"
-        )
-    try:
-        found = json.loads(config_file.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{what} weights: {config_file} is not valid JSON ({err})") from err
+    found = read_config_json(path, what, f"a {model_class.__name__} directory")
     wrong = [
         f"{k}={found.get(k)!r} ({fields.get(k, 'the config')} = {_plain(v)!r})"
         for k, v in expected.items()

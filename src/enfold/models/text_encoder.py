@@ -16,6 +16,7 @@ from safetensors.torch import load_file, save_file
 
 from ..io import atomic_file
 from .config import TextConfig
+from .pretrained import read_config_json
 
 
 @dataclass
@@ -92,18 +93,8 @@ class HFTextEncoder:
 def check_text_source(config: TextConfig) -> Path:
     """The text model's directory, once its config.json agrees with `config` (pooled_dim: its hidden size; token_dim:
     that, or times its layers for token_layers "all"); read before any weights are loaded."""
-    import json
-
     path = resolve_text_source(config.source)
-    file = path / "config.json"
-    if not file.is_file():
-        raise FileNotFoundError(
-            f"text encoder weights: {path} has no config.json (expected a transformers or sentence-transformers model)"
-        )
-    try:
-        found = json.loads(file.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"text encoder weights: {file} is not valid JSON ({err})") from err
+    found = read_config_json(Path(path), "text encoder", "a transformers or sentence-transformers model")
     found = found.get("text_config") or found
     hidden, layers = found.get("hidden_size"), found.get("num_hidden_layers")
     if not isinstance(hidden, int) or not isinstance(layers, int):
