@@ -24,7 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
-from ..io import AtomicDirectory, atomic_directory
+from ..io import AtomicDirectory, atomic_directory, partial_path
 from .stats import aggregate_stats, feature_stats, image_stats, stats_from_json, stats_to_json
 from .video import (
     DEFAULT_CRF,
@@ -356,9 +356,7 @@ class LeRobotDataset:
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
-        if (self.root / INCOMPLETE_MARKER).exists() or (
-            not self.root.exists() and self.root.with_name(self.root.name + ".incomplete").exists()
-        ):
+        if (self.root / INCOMPLETE_MARKER).exists() or (not self.root.exists() and partial_path(self.root).exists()):
             raise DatasetError(f"{self.root} is an incomplete dataset (an interrupted write); write it again")
         self.info = _read_json(self.root / INFO_PATH)
         version = self.info.get("codebase_version")

@@ -37,7 +37,7 @@ from ..data.windows import (
     dataset_fingerprint,
     window_indices,
 )
-from ..io import atomic_directory
+from ..io import atomic_directory, partial_path
 from ..models.config import EnfoldConfig
 from ..models.text_encoder import CachedTextEncoder, HFTextEncoder, build_text_encoder
 from ..models.vae import VideoVAE
@@ -425,7 +425,7 @@ class LatentCache:
         self.path = Path(path)
         manifest_path = self.path / MANIFEST_NAME
         if not manifest_path.is_file():
-            partial = self.path.with_name(self.path.name + ".incomplete")
+            partial = partial_path(self.path)
             why = f" ({partial} is an interrupted build)" if partial.exists() else ""
             raise FileNotFoundError(f"no latent cache at {self.path}{why}: build it with `enfold cache`")
         self.manifest = json.loads(manifest_path.read_text())
