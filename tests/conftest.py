@@ -19,6 +19,13 @@ except ImportError:
     collect_ignore = ["interop"]
 
 
+def sampled_preset(name: str = "tiny"):
+    """The preset with its action flow sampled from N(0, I) (the tiny preset's chunks start from 0, one per
+    observation): for tests of noise streams, seeds and reseeding."""
+    config = get_preset(name)
+    return config.replace(action_head=dataclasses.replace(config.action_head, noise_scale=1.0))
+
+
 @pytest.fixture(scope="session")
 def tiny_config():
     return get_preset("tiny")

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import sampled_preset
 from enfold import Enfold, get_preset
 from enfold.data.stats import Normalizer
 from enfold.envs.metaworld import MetaWorldConfig
@@ -53,7 +54,7 @@ def _export(directory, config, seed: int = 0) -> str:
 
 @pytest.fixture(scope="module")
 def control(tmp_path_factory) -> str:
-    return _export(tmp_path_factory.mktemp("run") / "control", get_preset("tiny"))
+    return _export(tmp_path_factory.mktemp("run") / "control", sampled_preset())  # seeds change the noise too
 
 
 @pytest.fixture(scope="module")
@@ -274,7 +275,7 @@ def test_an_interrupted_evaluation_resumes_its_finished_episodes(control, tmp_pa
 
     with pytest.raises(EvalError, match=r"holds episodes of a different evaluation \(replan differ\)"):
         evaluate(control, output=output, videos=1, replan=4, **options)
-    other = _export(tmp_path / "other", get_preset("tiny"), seed=1)
+    other = _export(tmp_path / "other", sampled_preset(), seed=1)
     with pytest.raises(EvalError, match=r"\(checkpoint_sha256 differ\)"):
         evaluate(other, output=output, videos=1, **options)
 

@@ -3,6 +3,7 @@ adapter make the same views from the same camera frames, and no module reaches i
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
 
@@ -82,3 +83,54 @@ def test_processor_needs_the_configs_keys(tiny_config):
     assert Processor(tiny_config).describe()["image_fit"] == "resize"
     with pytest.raises(ValueError, match="image fit must be one of"):
         fit_frames(np.zeros((1, 32, 32, 3), np.uint8), 64, 64, "stretch")
+
+
+def test_noise_scale_zero_gives_one_chunk_per_observation_and_overrides_the_exports(tiny_model):
+    def with_noise_scale(scale: float) -> Enfold:
+        head = dataclasses.replace(tiny_model.config.action_head, noise_scale=scale)
+        model = Enfold(
+            dataclasses.replace(tiny_model.config, action_head=head),
+            components=("encoder", "action_head"),
+            text_encoder=tiny_model.text_encoder,
+        )
+        model.load_state_dict(tiny_model.state_dict(), strict=False)
+        return model
+
+    assert tiny_model.config.action_head.noise_scale == 0.0  # the tiny preset's: chunks from the mean path
+    sampled = with_noise_scale(1.0)
+    config = sampled.config
+    dims = config.action_head
+    stats = {
+        config.data.state_key: {"mean": np.zeros(dims.state_dim), "std": np.ones(dims.state_dim)},
+        config.data.action_key: {"mean": np.zeros(dims.action_dim), "std": np.ones(dims.action_dim)},
+    }
+    normalizer = Normalizer("mean_std", stats)
+    views = {v.name: np.random.default_rng(0).integers(0, 255, (v.height, v.width, 3), np.uint8) for v in config.views}
+    observation = {"views": views, "state": np.zeros(dims.state_dim, np.float32), "instruction": "reach"}
+
+    def chunks(scale: float | None, seeds: tuple[int, ...]) -> list[np.ndarray]:
+        policy = ControlPolicy(sampled, normalizer, clamp_actions=False, noise_scale=scale)
+        out = []
+        for seed in seeds:
+            policy.reseed(seed)
+            out.append(policy.infer(observation))
+        return out
+
+    np.testing.assert_array_equal(chunks(1.0, (4,))[0], chunks(None, (4,))[0])  # the export's own scale
+    a, b = chunks(0.0, (1, 2))
+    np.testing.assert_array_equal(a, b)  # no noise: the same chunk whatever the seed
+    x, y = chunks(1.0, (1, 2))
+    assert np.abs(x - y).max() > 1e-3
+    half = chunks(0.5, (1,))[0]
+    assert np.abs(half - x).max() > 1e-4 and np.abs(half - a).max() > 1e-4  # between, neither end
+    with pytest.raises(ValueError, match="noise_scale"):
+        ControlPolicy(sampled, normalizer, noise_scale=1.5)
+
+    # the same scale recorded in the config: the action head draws it, every path agrees with the override above
+    policy = ControlPolicy(with_noise_scale(0.5), normalizer, clamp_actions=False)
+    policy.reseed(1)
+    np.testing.assert_allclose(policy.infer(observation), half, atol=1e-5)
+    policy = ControlPolicy(tiny_model, normalizer, clamp_actions=False)  # the preset's 0
+    np.testing.assert_allclose(policy.infer(observation), a, atol=1e-5)
+    with pytest.raises(ValueError, match="noise_scale must be in"):
+        dataclasses.replace(config, action_head=dataclasses.replace(dims, noise_scale=-0.1))

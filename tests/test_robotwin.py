@@ -13,7 +13,8 @@ import pytest
 import torch
 import yaml
 
-from enfold import Enfold, get_preset
+from conftest import sampled_preset
+from enfold import Enfold
 from enfold.data.stats import Normalizer
 from enfold.eval import robotwin
 from enfold.models.config import TemporalConfig, ViewLayout
@@ -24,7 +25,7 @@ CAMERA_COLOURS = {"head_camera": (200, 10, 10), "left_camera": (10, 200, 10), "r
 
 def robotwin_tiny_config():
     """tiny, laid out like paper-robotwin: front over the two wrist views, 14-D joints, replan 24 of 32."""
-    base = get_preset("tiny")
+    base = sampled_preset()  # each episode's own noise stream is tested
     return base.replace(
         name="tiny-robotwin",
         views=(

@@ -24,6 +24,7 @@ from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from websockets.exceptions import ConnectionClosedError, InvalidStatus
 from websockets.sync.client import connect
 
+from conftest import sampled_preset
 from enfold import Enfold, get_preset
 from enfold.data.stats import Normalizer
 from enfold.policy import ControlPolicy
@@ -41,7 +42,7 @@ INSTRUCTION = "push the puck to the goal"
 @pytest.fixture(scope="module")
 def control_dir(tmp_path_factory):
     """A tiny random control export with stats that make unnormalizing and clamping visible."""
-    config = get_preset("tiny")
+    config = sampled_preset()  # seeded noise streams are what the server's seeds restart
     torch.manual_seed(0)
     directory = tmp_path_factory.mktemp("serve") / "control"
     Enfold(config, components=("encoder", "action_head")).save_pretrained(directory)

@@ -440,6 +440,13 @@ def _imagine(output: Path, plan: DemoBudget, seed: int) -> None:
     (output / "imagination" / "imagination.json").write_text(json.dumps(record, indent=2) + "\n")
 
 
+def _chunking(settings: dict[str, Any]) -> str:
+    """How the evaluation ran the action chunks, from its results.json settings."""
+    noise = settings.get("noise_scale", 1.0)
+    start = "from 0 (one chunk per observation)" if noise == 0 else f"from N(0, I) x {noise:g}"
+    return f"{settings['replan']} of each {settings['horizon']}-action chunk executed, the flow sampled {start}"
+
+
 def write_report(output: str | Path) -> Path:
     """report.md from what the stages left under `output`."""
     from .train.metrics import plot_run
@@ -465,7 +472,7 @@ def write_report(output: str | Path) -> Path:
         f"Budget `{budget['name']}`, seed {settings['seed']}: {budget['demos_per_task']} demonstrations per task, "
         f"{budget['train_steps']} training steps of batch {budget['batch_size']} (lr {budget['learning_rate']:g}, "
         f"{ema}) for each policy, {teacher}; {budget['episodes_per_task']} evaluation episodes per task, the same "
-        "seeds for both policies.",
+        f"seeds for both policies, {_chunking(results[RUNS[0]]['settings'])}.",
         "",
     ]
     lines += ["## Stages", "", "| stage | wall time (s) | this invocation |", "|---|---:|---|"]

@@ -56,7 +56,13 @@ class ControlPolicy:
     """Encoder + action head + normalization of one control export; `infer` returns unnormalized action chunks."""
 
     def __init__(
-        self, model: Enfold, normalizer: Normalizer, source: str = "", clamp_actions: bool = True, seed: int = 0
+        self,
+        model: Enfold,
+        normalizer: Normalizer,
+        source: str = "",
+        clamp_actions: bool = True,
+        seed: int = 0,
+        noise_scale: float | None = None,
     ) -> None:
         config = model.config
         for key in (config.data.state_key, config.data.action_key):
@@ -69,13 +75,22 @@ class ControlPolicy:
         self.config = config
         self.normalizer = normalizer
         self.source = source
+        if noise_scale is not None and not 0.0 <= noise_scale <= 1.0:
+            raise ValueError(f"noise_scale must be in [0, 1], got {noise_scale}")
         self.generator = torch.Generator().manual_seed(seed)
+        # None: the export's own (action_head.noise_scale); a value here overrides it for this policy
+        self.noise_scale = config.action_head.noise_scale if noise_scale is None else noise_scale
         self.action_bounds = self.processor.action_bounds
         self.last_timing: ChunkTiming | None = None
 
     @classmethod
     def load(
-        cls, directory: str | Path, device: str | torch.device = "cpu", clamp_actions: bool = True, seed: int = 0
+        cls,
+        directory: str | Path,
+        device: str | torch.device = "cpu",
+        clamp_actions: bool = True,
+        seed: int = 0,
+        noise_scale: float | None = None,
     ) -> ControlPolicy:
         """Load RUN_DIR/control (or any directory holding the same three files), naming what is missing."""
         directory = Path(directory)
@@ -88,7 +103,8 @@ class ControlPolicy:
             )
             raise FileNotFoundError(f"{directory} lacks {', '.join(missing)}{hint}")
         model = Enfold.from_pretrained(directory, components=CONTROL, device=device)
-        return cls(model, Normalizer.load(directory / NORM_STATS_NAME), str(directory), clamp_actions, seed)
+        normalizer = Normalizer.load(directory / NORM_STATS_NAME)
+        return cls(model, normalizer, str(directory), clamp_actions, seed, noise_scale)
 
     @property
     def clamp_actions(self) -> bool:
@@ -127,7 +143,12 @@ class ControlPolicy:
         model_started = time.perf_counter()
         views_t = {k: torch.from_numpy(v).to(device) for k, v in views.items()}
         state_t = torch.from_numpy(self.processor.normalize_state(state))
-        chunk = self.model.act({"views": views_t, "state": state_t}, instruction, generator=self.generator)
+        noise = None
+        if self.noise_scale != self.config.action_head.noise_scale:  # an override: drawn as the head draws it
+            shape = (state_t.shape[0], self.horizon, self.action_dim)
+            noise = torch.randn(shape, generator=self.generator) * self.noise_scale
+        observation_t = {"views": views_t, "state": state_t}
+        chunk = self.model.act(observation_t, instruction, noise=noise, generator=self.generator)
         chunk = chunk.float().cpu().numpy()
         model_ms = (time.perf_counter() - model_started) * 1e3
         actions = self.processor.actions(chunk)

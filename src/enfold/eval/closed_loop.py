@@ -242,6 +242,7 @@ def evaluate(
     env_config: Any | None = None,
     episode_timeout_s: float | None = None,
     faults: Sequence[Fault] = (),
+    noise_scale: float | None = None,
 ) -> EvalResult:
     """Evaluate a control export closed-loop; results.json, results.md and videos go to ``output`` if given.
 
@@ -255,12 +256,16 @@ def evaluate(
     With an ``output``, each finished episode is appended to OUTPUT/episodes.jsonl as it comes in
     (`enfold.eval.resume`): an evaluation that was interrupted and is run again into the same output keeps its
     finished episodes and runs only the others; one with another checkpoint or settings is refused. ``faults`` are
-    the tests' injected failures (`enfold.eval.pool.Fault`).
+    the tests' injected failures (`enfold.eval.pool.Fault`). ``noise_scale`` overrides the export's
+    `action_head.noise_scale` (the action flow's initial noise times this; 0: deterministic chunks).
     """
     started = time.perf_counter()
+    if noise_scale is not None and not 0.0 <= noise_scale <= 1.0:
+        raise ValueError(f"noise_scale must be in [0, 1], got {noise_scale}")
     checkpoint = resolve_checkpoint(checkpoint)
-    policy = load_policy(checkpoint, device)
+    policy = load_policy(checkpoint, device, noise_scale)
     config = policy.config
+    noise_scale = policy.noise_scale
     bench = _benchmark(env, config, checkpoint, max_episode_steps, env_config)
     if seeds is not None:
         seeds = {task: [int(s) for s in task_seeds] for task, task_seeds in seeds.items()}
@@ -303,6 +308,7 @@ def evaluate(
         max_steps=max_steps,
         device=device,
         video_dir=str(output_dir / "videos") if output_dir is not None and videos else None,
+        noise_scale=noise_scale,
     )
     jobs = [
         EpisodeJob(task, index, episode_seed, record_video=index < videos)
@@ -320,6 +326,7 @@ def evaluate(
             "device": device,
             "videos_per_task": videos,
             "seeds": seeds,
+            **({"noise_scale": noise_scale} if noise_scale != 1.0 else {}),  # earlier logs stay resumable
         }
         log = EpisodeLog(output_dir, identity)  # refuses an output holding another evaluation's episodes
     finished = dict(log.records) if log is not None else {}
@@ -354,6 +361,7 @@ def evaluate(
         "seed": min(seeds[tasks[0]]),
         "seeds": seeds,
         "replan": replan,
+        "noise_scale": noise_scale,
         "horizon": horizon,
         "max_episode_steps": max_steps,
         "views": {v.name: [v.height, v.width] for v in config.views},
@@ -414,6 +422,7 @@ def _evaluate_and_print(args: argparse.Namespace, seeds: Mapping[str, Sequence[i
         progress=not args.no_progress,
         seeds=seeds,
         episode_timeout_s=args.episode_timeout,
+        noise_scale=args.noise_scale,
     )
     for task, s in result.per_task.items():
         rate = "n/a" if s.success_rate is None else f"{100 * s.success_rate:5.1f}%"
@@ -449,6 +458,12 @@ def add_command(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--tasks", nargs="+", help="a subset of the benchmark's tasks (default: all)")
     parser.add_argument("--episodes-per-task", type=int, default=DEFAULT_EPISODES_PER_TASK)
     parser.add_argument("--replan", type=int, help="actions executed per predicted chunk (default: the preset's, 10)")
+    parser.add_argument(
+        "--noise-scale",
+        type=float,
+        help="the action flow's initial noise times this, in [0, 1] (0: deterministic chunks; default: the "
+        "export's action_head.noise_scale)",
+    )
     parser.add_argument("--workers", type=int, default=2, help="rollout processes (0: run in this process)")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="episode seed = this + index within the task")
     parser.add_argument("--seeds-from", help="a results.json whose episode seeds to reuse (same initial states)")

@@ -234,14 +234,15 @@ class RolloutSettings:
     max_steps: int | None  # None: the environment's own limit (its ``max_episode_steps``)
     device: str = "cpu"
     video_dir: str | None = None
+    noise_scale: float | None = None  # the action flow's initial noise times this (None: the export's own)
 
 
-def load_policy(checkpoint: str | Path, device: str = "cpu") -> Any:
+def load_policy(checkpoint: str | Path, device: str = "cpu", noise_scale: float | None = None) -> Any:
     """`ControlPolicy.load`, with the failure named as the checkpoint's."""
     from ..policy import ControlPolicy
 
     try:
-        return ControlPolicy.load(checkpoint, device=device)
+        return ControlPolicy.load(checkpoint, device=device, noise_scale=noise_scale)
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise EvalSetupError(f"cannot load the control export {checkpoint}: {err}") from err
 
@@ -319,7 +320,7 @@ def episode_runner(settings: RolloutSettings, worker: int | None) -> EpisodeRunn
     import torch
 
     torch.set_num_threads(1)
-    policy = load_policy(settings.checkpoint, settings.device)
+    policy = load_policy(settings.checkpoint, settings.device, settings.noise_scale)
     warm_up(policy)
     return EpisodeRunner(policy, settings, worker)
 

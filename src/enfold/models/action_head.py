@@ -91,13 +91,18 @@ class ActionHead(nn.Module):
         noise, sigmas = self._start(z, num_steps, noise, generator)
         return euler_sample(lambda x, s: self.velocity(x, s, context).float(), noise, sigmas)
 
+    def initial_noise(self, batch_size: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Where sampling starts: N(0, I) drawn on the CPU (a seed gives the same chunk on any device), times the
+        config's `noise_scale`."""
+        shape = (batch_size, self.horizon, self.config.action_dim)
+        return torch.randn(shape, generator=generator) * self.config.noise_scale
+
     def _start(
         self, z: torch.Tensor, num_steps: int | None, noise: torch.Tensor | None, generator: torch.Generator | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The initial noise (drawn on the CPU, so a seed gives the same chunk on any device) and the Euler sigmas."""
         if noise is None:
-            shape = (z.shape[0], self.horizon, self.config.action_dim)
-            noise = torch.randn(shape, generator=generator, device="cpu").to(z.device)
+            noise = self.initial_noise(z.shape[0], generator).to(z.device)
         sigmas = self.schedule.inference_sigmas(num_steps or self.config.sampling_steps, z.device)
         return noise.float(), sigmas  # integrate in float32
 

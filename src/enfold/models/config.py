@@ -129,6 +129,9 @@ class ActionHeadConfig:
     num_train_timesteps: int = 1000
     flow_shift: float = 5.0
     sampling_steps: int = 10
+    # Sampling starts from N(0, I) times this: 1 is the flow as trained; < 1 starts nearer the mean path (0: one
+    # deterministic chunk per observation), which trades the chunks' diversity for precision.
+    noise_scale: float = 1.0
     z_merge: int = 1  # k > 1: each k x k block of z's patch tokens is one input token (concatenated, then projected)
 
 
@@ -411,6 +414,8 @@ def _validate(config: EnfoldConfig) -> None:
             f"{name}: action_head.z_merge {k} must tile every view's patch grid (each view's size and offset a "
             f"multiple of {p * k} px), so that no merged token spans two views"
         )
+    if not 0.0 <= config.action_head.noise_scale <= 1.0:
+        raise ValueError(f"{name}: action_head.noise_scale must be in [0, 1], got {config.action_head.noise_scale}")
     if not 0 < t.replan_steps <= t.action_horizon:
         raise ValueError(f"{name}: replan_steps must be in 1..{t.action_horizon}")
     if enc.hidden_size % enc.num_heads:
@@ -512,6 +517,10 @@ PRESETS: dict[str, EnfoldConfig] = {
             action_dim=4,
             state_dim=4,
             z_merge=2,
+            # Chunks from the mean path (no initial noise): measured on the same three exports of each policy,
+            # Enfold 44.0% -> 47.7%, action-only 41.0% -> 50.7% (10 demonstrations per task leave the flow's
+            # samples too spread to place a gripper on a 2 px target).
+            noise_scale=0.0,
         ),
         # The paper's future clip is 32 frames at LIBERO's 20 Hz, 1.6 s; MetaWorld steps at 80 Hz, so the same time is
         # 128 frames: at stride 16 the generator still sees 1 + 8 frames (measured +4 points for Enfold). Chunks of 16

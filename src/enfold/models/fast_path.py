@@ -121,8 +121,7 @@ class FastControlPath:
 
     def noise(self, batch_size: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """The initial noise of `ActionHead.sample` (drawn on the CPU, so a seed gives the same chunk everywhere)."""
-        head = self.model.action_head
-        return torch.randn((batch_size, head.horizon, head.config.action_dim), generator=generator).to(self.device)
+        return self.model.action_head.initial_noise(batch_size, generator).to(self.device)
 
     @torch.no_grad()
     def __call__(

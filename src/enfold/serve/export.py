@@ -6,8 +6,9 @@ Two graphs of fixed batch, float32:
 - ``encoder.onnx``: ``canvas`` (B, 3, H, W) in [0, 1] (the views tiled on the preset's canvas, see config.json
   ``views``; the ImageNet normalization is inside the graph) and ``text_pooled`` (B, pooled_dim) -> ``z``.
 - ``action_head.onnx``: ``z``, ``state`` (B, state_dim, normalized with norm_stats.json) and ``noise``
-  (B, horizon, action_dim) ~ N(0, I) -> ``actions`` (B, horizon, action_dim) in the normalized action space: the
-  prefix context computed once and the Euler loop unrolled (`euler_steps` steps, sigmas baked in).
+  (B, horizon, action_dim) ~ N(0, I) times config.json's ``action_head.noise_scale`` -> ``actions`` (B, horizon,
+  action_dim) in the normalized action space: the prefix context computed once and the Euler loop unrolled
+  (`euler_steps` steps, sigmas baked in).
 
 The text encoder stays in PyTorch (`enfold.models.text_encoder`, named by config.json ``text``): it runs once per
 instruction, and its pooled output is what ``text_pooled`` takes. config.json and norm_stats.json are copied next to
@@ -208,6 +209,7 @@ def export_onnx(
         "opset": opsets,
         "euler_steps": steps,
         "sigmas": [float(s) for s in action_head.sigmas],
+        "noise": f"N(0, I) times {config.action_head.noise_scale} (action_head.noise_scale), as ControlPolicy draws it",
         "graphs": {
             "encoder": {
                 "file": ENCODER_FILE,
