@@ -457,7 +457,9 @@ def add_command(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--env", default="metaworld-mt10", choices=list(ENVS))
     parser.add_argument("--tasks", nargs="+", help="a subset of the benchmark's tasks (default: all)")
     parser.add_argument("--episodes-per-task", type=int, default=DEFAULT_EPISODES_PER_TASK)
-    parser.add_argument("--replan", type=int, help="actions executed per predicted chunk (default: the preset's, 10)")
+    parser.add_argument(
+        "--replan", type=int, help="actions executed per predicted chunk (default: the export's temporal.replan_steps)"
+    )
     parser.add_argument(
         "--noise-scale",
         type=float,
