@@ -84,3 +84,17 @@ def test_budgets():
         resolve_budget("forever")
     with pytest.raises(ValueError, match="positive"):
         resolve_budget("-1")
+
+
+def test_stage_log_says_how_a_reused_stage_finished(tmp_path):
+    from enfold.demo import _StageLog
+
+    (tmp_path / "copied").mkdir()  # a stage whose output another process wrote: no record of its time
+    log = _StageLog(tmp_path / "stages.json")
+    said: list[str] = []
+    log.run("timed", lambda: False, lambda: None, said.append)
+    log.run("timed", lambda: True, lambda: None, said.append)
+    log.run("copied", (tmp_path / "copied").is_dir, lambda: None, said.append)
+    assert said[-2].startswith("[timed] reused (finished earlier in ") and said[-2].endswith(" s)")
+    assert said[-1] == "[copied] reused (finished earlier by another process)"
+    assert json.loads((tmp_path / "stages.json").read_text())["copied"] == {"reused": True}

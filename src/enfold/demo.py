@@ -146,7 +146,8 @@ class _StageLog:
             entry = self.entries.get(name, {})
             entry["reused"] = True
             self.entries[name] = entry
-            say(f"[{name}] reused (finished earlier in {entry.get('seconds', float('nan')):.0f} s)")
+            took = f" in {entry['seconds']:.0f} s" if "seconds" in entry else " by another process"  # e.g. a copied run
+            say(f"[{name}] reused (finished earlier{took})")
             self._save()
             return
         say(f"[{name}] ...")
