@@ -87,7 +87,7 @@ def test_budgets():
 
 
 def test_stage_log_says_how_a_reused_stage_finished(tmp_path):
-    from enfold.demo import _StageLog
+    from enfold.demo import _StageLog, stage_seconds
 
     (tmp_path / "copied").mkdir()  # a stage whose output another process wrote: no record of its time
     log = _StageLog(tmp_path / "stages.json")
@@ -97,4 +97,7 @@ def test_stage_log_says_how_a_reused_stage_finished(tmp_path):
     log.run("copied", (tmp_path / "copied").is_dir, lambda: None, said.append)
     assert said[-2].startswith("[timed] reused (finished earlier in ") and said[-2].endswith(" s)")
     assert said[-1] == "[copied] reused (finished earlier by another process)"
-    assert json.loads((tmp_path / "stages.json").read_text())["copied"] == {"reused": True}
+    stages = json.loads((tmp_path / "stages.json").read_text())
+    assert stages["copied"] == {"reused": True}
+    assert stage_seconds(stages["copied"]) == "not timed (another process)"  # the reports' cell, not "nan"
+    assert stage_seconds(stages["timed"]).isdigit()

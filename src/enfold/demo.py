@@ -132,6 +132,11 @@ def resolve_budget(budget: str | float | DemoBudget) -> DemoBudget:
     return BUDGETS["default"].scaled(factor)
 
 
+def stage_seconds(entry: dict[str, Any]) -> str:
+    """A stage's wall time for a report table; a stage another process finished (a copied run) has none."""
+    return f"{entry['seconds']:.0f}" if "seconds" in entry else "not timed (another process)"
+
+
 class _StageLog:
     """stages.json: per stage, its wall time and whether this invocation ran it or reused it."""
 
@@ -483,7 +488,7 @@ def write_report(output: str | Path) -> Path:
         how = "reused" if entry.get("reused") else "ran"
         if entry.get("alongside"):
             how += f", alongside {entry['alongside']} (not in the total)"
-        lines.append(f"| {name} | {entry.get('seconds', float('nan')):.0f} | {how} |")
+        lines.append(f"| {name} | {stage_seconds(entry)} | {how} |")
     total = sum(e.get("seconds", 0.0) for n, e in stages.items() if n != "report" and not e.get("alongside"))
     lines += [f"| **total** | **{total:.0f}** | |", ""]
 

@@ -33,6 +33,7 @@ from .demo import (
     _train_config,
     _train_vae,
     resolve_budget,
+    stage_seconds,
 )
 
 KINDS = ("ablation", "recipe", "scarce-labels")
@@ -334,7 +335,7 @@ def write_study_report(output: str | Path) -> Path:
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     lines += ["", f"![success per run]({_plot(output, names, summary, success, tasks, keys)})", ""]
     lines += ["## Stages", "", "| stage | wall time (s) |", "|---|---:|"]
-    lines += [f"| {n} | {e.get('seconds', float('nan')):.0f} |" for n, e in stages.items() if n != "report"]
+    lines += [f"| {n} | {stage_seconds(e)} |" for n, e in stages.items() if n != "report"]
     total = sum(e.get("seconds", 0.0) for n, e in stages.items() if n != "report")
     lines += [f"| **total** | **{total:.0f}** |", ""]
     report = output / "report.md"
