@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from .data.stats import Normalizer
+from .models.config import check_noise_scale
 from .models.enfold import CONFIG_NAME, CONTROL, WEIGHTS_NAME, Enfold
 from .models.text_encoder import MemoTextEncoder
 from .processor import Processor
@@ -75,11 +76,9 @@ class ControlPolicy:
         self.config = config
         self.normalizer = normalizer
         self.source = source
-        if noise_scale is not None and not 0.0 <= noise_scale <= 1.0:
-            raise ValueError(f"noise_scale must be in [0, 1], got {noise_scale}")
         self.generator = torch.Generator().manual_seed(seed)
         # None: the export's own (action_head.noise_scale); a value here overrides it for this policy
-        self.noise_scale = config.action_head.noise_scale if noise_scale is None else noise_scale
+        self.noise_scale = config.action_head.noise_scale if noise_scale is None else check_noise_scale(noise_scale)
         self.action_bounds = self.processor.action_bounds
         self.last_timing: ChunkTiming | None = None
 
@@ -143,10 +142,7 @@ class ControlPolicy:
         model_started = time.perf_counter()
         views_t = {k: torch.from_numpy(v).to(device) for k, v in views.items()}
         state_t = torch.from_numpy(self.processor.normalize_state(state))
-        noise = None
-        if self.noise_scale != self.config.action_head.noise_scale:  # an override: drawn as the head draws it
-            shape = (state_t.shape[0], self.horizon, self.action_dim)
-            noise = torch.randn(shape, generator=self.generator) * self.noise_scale
+        noise = self.model.action_head.initial_noise(state_t.shape[0], self.generator, self.noise_scale)
         observation_t = {"views": views_t, "state": state_t}
         chunk = self.model.act(observation_t, instruction, noise=noise, generator=self.generator)
         chunk = chunk.float().cpu().numpy()

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..models.config import check_noise_scale
 from ..policy import read_env_config
 from .pool import Fault
 from .report import EvalResult
@@ -260,8 +261,8 @@ def evaluate(
     `action_head.noise_scale` (the action flow's initial noise times this; 0: deterministic chunks).
     """
     started = time.perf_counter()
-    if noise_scale is not None and not 0.0 <= noise_scale <= 1.0:
-        raise ValueError(f"noise_scale must be in [0, 1], got {noise_scale}")
+    if noise_scale is not None:
+        check_noise_scale(noise_scale)  # before loading anything
     checkpoint = resolve_checkpoint(checkpoint)
     policy = load_policy(checkpoint, device, noise_scale)
     config = policy.config

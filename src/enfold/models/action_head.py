@@ -91,20 +91,22 @@ class ActionHead(nn.Module):
         noise, sigmas = self._start(z, num_steps, noise, generator)
         return euler_sample(lambda x, s: self.velocity(x, s, context).float(), noise, sigmas)
 
-    def initial_noise(self, batch_size: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Where sampling starts: N(0, I) drawn on the CPU (a seed gives the same chunk on any device), times the
-        config's `noise_scale`."""
+    def initial_noise(
+        self, batch_size: int, generator: torch.Generator | None = None, scale: float | None = None
+    ) -> torch.Tensor:
+        """Where sampling starts: N(0, I) drawn on the CPU (a seed gives the same chunk on any device), times
+        `scale` (None: the config's `noise_scale`)."""
         shape = (batch_size, self.horizon, self.config.action_dim)
-        return torch.randn(shape, generator=generator) * self.config.noise_scale
+        return torch.randn(shape, generator=generator) * (self.config.noise_scale if scale is None else scale)
 
     def _start(
         self, z: torch.Tensor, num_steps: int | None, noise: torch.Tensor | None, generator: torch.Generator | None
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The initial noise (drawn on the CPU, so a seed gives the same chunk on any device) and the Euler sigmas."""
         if noise is None:
-            noise = self.initial_noise(z.shape[0], generator).to(z.device)
+            noise = self.initial_noise(z.shape[0], generator)
         sigmas = self.schedule.inference_sigmas(num_steps or self.config.sampling_steps, z.device)
-        return noise.float(), sigmas  # integrate in float32
+        return noise.to(z.device, torch.float32), sigmas  # integrate in float32
 
     def velocity_uncached(
         self, noisy_actions: torch.Tensor, sigmas: torch.Tensor, z: torch.Tensor, state: torch.Tensor

@@ -349,6 +349,13 @@ _NESTED: dict[tuple[str, str], type] = {
 }
 
 
+def check_noise_scale(value: float, what: str = "noise_scale") -> float:
+    """`value` if it is a valid scale of the action flow's initial noise, in [0, 1]; else a ValueError naming `what`."""
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"{what} must be in [0, 1], got {value}")
+    return value
+
+
 def _validate(config: EnfoldConfig) -> None:
     name = f"preset {config.name!r}"
     if not config.views:
@@ -414,8 +421,7 @@ def _validate(config: EnfoldConfig) -> None:
             f"{name}: action_head.z_merge {k} must tile every view's patch grid (each view's size and offset a "
             f"multiple of {p * k} px), so that no merged token spans two views"
         )
-    if not 0.0 <= config.action_head.noise_scale <= 1.0:
-        raise ValueError(f"{name}: action_head.noise_scale must be in [0, 1], got {config.action_head.noise_scale}")
+    check_noise_scale(config.action_head.noise_scale, f"{name}: action_head.noise_scale")
     if not 0 < t.replan_steps <= t.action_horizon:
         raise ValueError(f"{name}: replan_steps must be in 1..{t.action_horizon}")
     if enc.hidden_size % enc.num_heads:
