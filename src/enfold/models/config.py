@@ -183,6 +183,9 @@ class LossConfig:
     smooth_l1_beta: float = 1.0
     variant: str = "multi-level"
     single_level_tap: int | None = None  # the teacher block of "single-level"; None: the last of tap_layers
+    # Flow draws (t, noise) of the action loss per training window, all on the window's one z: the head's loss
+    # is averaged over k noisy chunks for the price of k action suffixes (the prefix is computed once).
+    action_samples: int = 1
 
 
 @dataclass(frozen=True)
@@ -404,6 +407,8 @@ def _validate(config: EnfoldConfig) -> None:
             f"{name}: {t.vae_future_frames} future VAE frames not divisible by the VAE's temporal compression "
             f"{config.vae.temporal_compression}"
         )
+    if config.loss.action_samples < 1:
+        raise ValueError(f"{name}: loss.action_samples must be >= 1, got {config.loss.action_samples}")
     if config.loss.variant not in VARIANTS:
         raise ValueError(f"{name}: loss.variant {config.loss.variant!r} is not one of {VARIANTS}")
     for layer in config.teacher_taps:

@@ -278,14 +278,16 @@ class Enfold(nn.Module):
             loss_g2r = g2r_loss(prediction, target, cfg.loss.smooth_l1_beta)
 
         # task: flow matching of the action chunk from z (detached unless action-only) and the state
-        schedule = self.action_head.schedule
-        action_sigmas = schedule.sample_training_sigmas(batch_size, device, generator)
+        # (k = loss.action_samples draws of (t, noise) per window share the window's prefix keys/values)
+        k = cfg.loss.action_samples
+        context = [(_repeat(key, k), _repeat(value, k)) for key, value in self.action_head.context(z_for_task, state)]
+        actions, mask = _repeat(actions, k), _repeat(_action_mask(batch, device), k)
+        action_sigmas = self.action_head.schedule.sample_training_sigmas(batch_size * k, device, generator)
         action_noise = _randn_like(actions, generator)
-        context = self.action_head.context(z_for_task, state)
         action_velocity = self.action_head.velocity(
             add_noise(actions, action_noise, action_sigmas), action_sigmas, context
         )
-        loss_action = action_loss(action_velocity, velocity_target(actions, action_noise), _action_mask(batch, device))
+        loss_action = action_loss(action_velocity, velocity_target(actions, action_noise), mask)
 
         total = cfg.loss.lambda_g2r * loss_g2r + cfg.loss.lambda_r2g * loss_r2g + cfg.loss.lambda_task * loss_action
         return Losses(total=total, g2r=loss_g2r, r2g=loss_r2g, action=loss_action)
@@ -525,6 +527,11 @@ def _without_pretrained_paths(config: EnfoldConfig) -> EnfoldConfig:
 def _spatial_patch(config: EnfoldConfig) -> int:
     _, ph, pw = config.generator.patch_size
     return ph * pw
+
+
+def _repeat(x: torch.Tensor | None, k: int) -> torch.Tensor | None:
+    """Each window's rows k times in a row (k flow draws per window); None and k = 1 pass through."""
+    return x if x is None or k == 1 else x.repeat_interleave(k, dim=0)
 
 
 def _randn_like(x: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
