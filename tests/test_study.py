@@ -73,3 +73,4 @@ def test_scarce_label_study_smoke_mixes_the_videos(tmp_path, capsys):
     assert "action" not in json.loads((out / "pool" / "meta" / "info.json").read_text())["features"]
     alone = json.loads((out / "runs" / "enfold-seed0" / "run_config.json").read_text())["train"]
     assert alone["video_datasets"] == []
+    assert config["batch_size"] == 2 * alone["batch_size"]  # the videos come on top of the labelled windows

@@ -359,7 +359,7 @@ def _train_config(output: Path, run_dir: Path, dataset: str, steps: int, plan: D
         output=str(run_dir),
         preset="tiny",
         steps=steps,
-        batch_size=plan.batch_size,
+        batch_size=extra.pop("batch_size", plan.batch_size),
         learning_rate=plan.learning_rate,
         warmup_steps=plan.warmup_steps,
         seed=seed,

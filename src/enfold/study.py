@@ -187,6 +187,7 @@ def _train(output: Path, run_dir: Path, variant: str, with_video: bool, plan: St
     if with_video:
         video = {"video_datasets": (str(output / "pool"),), "video_ratio": plan.video_ratio}
         video["video_latent_caches"] = (str(output / _cache_dir(output / "pool") / "latents"),)
+        video["batch_size"] = mixed_batch_size(budget.batch_size, plan.video_ratio)
     config = _train_config(
         output,
         run_dir,
@@ -200,6 +201,12 @@ def _train(output: Path, run_dir: Path, variant: str, with_video: bool, plan: St
         **video,
     )
     train(config)
+
+
+def mixed_batch_size(labelled: int, video_ratio: float) -> int:
+    """The batch that holds `labelled` labelled windows when `video_ratio` of it is video: the videos are added to
+    what the runs without them see, not swapped for it (with half of 16 swapped, the action head saw 8 a step)."""
+    return round(labelled / (1.0 - video_ratio))
 
 
 def psnr_rows(output: Path, plan: StudyPlan) -> list[int]:
@@ -286,7 +293,8 @@ def write_study_report(output: str | Path) -> Path:
     lines += [
         f"Budget `{budget.name}`: {labelled} labelled demonstrations per task"
         + (
-            f", {plan.video_per_task} action-free videos per task (ratio {plan.video_ratio})"
+            f", {plan.video_per_task} action-free videos per task (ratio {plan.video_ratio}: the runs with them train"
+            f" on batches of {mixed_batch_size(budget.batch_size, plan.video_ratio)}, {budget.batch_size} labelled)"
             if plan.kind == "scarce-labels"
             else ""
         )
