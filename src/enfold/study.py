@@ -294,11 +294,13 @@ def write_study_report(output: str | Path) -> Path:
         f"Budget `{budget.name}`: {labelled} labelled demonstrations per task"
         + (
             f", {plan.video_per_task} action-free videos per task (ratio {plan.video_ratio}: the runs with them train"
-            f" on batches of {mixed_batch_size(budget.batch_size, plan.video_ratio)}, {budget.batch_size} labelled)"
+            f" on batches of {mixed_batch_size(budget.batch_size, plan.video_ratio)}, the labelled windows of every"
+            " run's batch plus the videos')"
             if plan.kind == "scarce-labels"
             else ""
         )
-        + f", {budget.train_steps} training steps of batch {budget.batch_size} per run, {plan.seeds} training seeds, "
+        + f", {budget.train_steps} training steps of {budget.batch_size} labelled windows per run, "
+        f"{plan.seeds} training seeds, "
         f"{budget.episodes_per_task} evaluation episodes per task ({len(keys)} in all), the same episodes for every "
         "run. Intervals: 95%, bootstrap over training seeds and episodes (paired where a difference is shown).",
         "",
