@@ -350,7 +350,16 @@ def _finished(run_dir: Path, steps: int) -> bool:
     )
 
 
-def _train_config(output: Path, run_dir: Path, dataset: str, steps: int, plan: DemoBudget, seed: int, **extra: Any):
+def _train_config(
+    output: Path,
+    run_dir: Path,
+    dataset: str,
+    steps: int,
+    plan: DemoBudget,
+    seed: int,
+    batch_size: int | None = None,  # None: the budget's
+    **extra: Any,
+):
     from .train.checkpoint import list_checkpoints
     from .train.trainer import TrainConfig
 
@@ -359,7 +368,7 @@ def _train_config(output: Path, run_dir: Path, dataset: str, steps: int, plan: D
         output=str(run_dir),
         preset="tiny",
         steps=steps,
-        batch_size=extra.pop("batch_size", plan.batch_size),
+        batch_size=batch_size or plan.batch_size,
         learning_rate=plan.learning_rate,
         warmup_steps=plan.warmup_steps,
         seed=seed,

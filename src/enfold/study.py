@@ -187,7 +187,6 @@ def _train(output: Path, run_dir: Path, variant: str, with_video: bool, plan: St
     if with_video:
         video = {"video_datasets": (str(output / "pool"),), "video_ratio": plan.video_ratio}
         video["video_latent_caches"] = (str(output / _cache_dir(output / "pool") / "latents"),)
-        video["batch_size"] = mixed_batch_size(budget.batch_size, plan.video_ratio)
     config = _train_config(
         output,
         run_dir,
@@ -195,6 +194,7 @@ def _train(output: Path, run_dir: Path, variant: str, with_video: bool, plan: St
         budget.train_steps,
         budget,
         seed,
+        batch_size=mixed_batch_size(budget.batch_size, plan.video_ratio) if with_video else None,
         variant=variant,
         ema_decay=budget.ema_decay,
         latent_cache=str(output / "cache" / "latents") if latents else None,
