@@ -41,6 +41,7 @@ def test_every_stage_ran_and_report_is_complete(demo):
         assert (output / run / "control" / "model.safetensors").is_file()
     for task in BUDGETS["smoke"].tasks:
         assert f"| {task} |" in text
+    assert "4 flow draws (t, noise) per window in the action loss" in text  # the tiny preset's, from the export
     assert "imagination.png" in text and (output / "imagination" / "imagination.png").is_file()
     assert (output / "imagination" / "imagination.gif").is_file()
     assert any(m.startswith("[collect] done in") for m in messages)

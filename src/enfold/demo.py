@@ -462,6 +462,13 @@ def _chunking(settings: dict[str, Any]) -> str:
     return f"{settings['replan']} of each {settings['horizon']}-action chunk executed, the flow sampled {start}"
 
 
+def _action_draws(output: Path) -> str:
+    """The action loss's flow draws per training window, from the Enfold export's config (1 before the field)."""
+    config = json.loads((output / "enfold" / "control" / "config.json").read_text())
+    draws = config.get("loss", {}).get("action_samples", 1)
+    return f"{draws} flow draw{'s' if draws != 1 else ''} (t, noise) per window in the action loss"
+
+
 def write_report(output: str | Path) -> Path:
     """report.md from what the stages left under `output`."""
     from .train.metrics import plot_run
@@ -486,7 +493,7 @@ def write_report(output: str | Path) -> Path:
     lines += [
         f"Budget `{budget['name']}`, seed {settings['seed']}: {budget['demos_per_task']} demonstrations per task, "
         f"{budget['train_steps']} training steps of batch {budget['batch_size']} (lr {budget['learning_rate']:g}, "
-        f"{ema}) for each policy, {teacher}; {budget['episodes_per_task']} evaluation episodes per task, the same "
+        f"{ema}, {_action_draws(output)}) for each policy, {teacher}; {budget['episodes_per_task']} evaluation episodes per task, the same "
         f"seeds for both policies, {_chunking(results[RUNS[0]]['settings'])}.",
         "",
     ]
