@@ -493,8 +493,8 @@ def write_report(output: str | Path) -> Path:
     lines += [
         f"Budget `{budget['name']}`, seed {settings['seed']}: {budget['demos_per_task']} demonstrations per task, "
         f"{budget['train_steps']} training steps of batch {budget['batch_size']} (lr {budget['learning_rate']:g}, "
-        f"{ema}, {_action_draws(output)}) for each policy, {teacher}; {budget['episodes_per_task']} evaluation episodes per task, the same "
-        f"seeds for both policies, {_chunking(results[RUNS[0]]['settings'])}.",
+        f"{ema}, {_action_draws(output)}) for each policy, {teacher}; {budget['episodes_per_task']} evaluation "
+        f"episodes per task, the same seeds for both policies, {_chunking(results[RUNS[0]]['settings'])}.",
         "",
     ]
     lines += ["## Stages", "", "| stage | wall time (s) | this invocation |", "|---|---:|---|"]
