@@ -538,7 +538,7 @@ PRESETS: dict[str, EnfoldConfig] = {
         # actions, 8 executed (0.2 s / 0.1 s at 80 Hz; 32 / 10 before): measured +5 for Enfold, +2 for action-only.
         temporal=TemporalConfig(action_horizon=16, video_future_frames=128, video_stride=16, replan_steps=8),
         # 4 flow draws per window in the action loss (about 5% of a step): over three training seeds Enfold 47.7% ->
-        # 51.3%, action-only 48.5% -> 51.0% over two (README, "The recipe", K4); the head sees 4x the (t, noise) pairs.
+        # 51.3%, action-only 50.7% -> 52.0% (README, "The recipe", K4); the head sees 4x the (t, noise) pairs.
         loss=LossConfig(action_samples=4),
         training=TrainingConfig(global_batch_size=8, epochs=1, steps=2000, precision="fp32"),
     ),
