@@ -463,9 +463,11 @@ def _chunking(settings: dict[str, Any]) -> str:
 
 
 def _action_draws(output: Path) -> str:
-    """The action loss's flow draws per training window, from the Enfold export's config (1 before the field)."""
-    config = json.loads((output / "enfold" / "control" / "config.json").read_text())
-    draws = config.get("loss", {}).get("action_samples", 1)
+    """The action loss's flow draws per training window, from the Enfold export's config (an export older than the
+    field reads its default, which is what it trained with)."""
+    from .models.config import EnfoldConfig
+
+    draws = EnfoldConfig.load(output / "enfold" / "control" / "config.json").loss.action_samples
     return f"{draws} flow draw{'s' if draws != 1 else ''} (t, noise) per window in the action loss"
 
 
