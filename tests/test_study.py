@@ -34,8 +34,16 @@ def test_study_plans():
     scarce = study_plan("scarce-labels", "long")
     assert (scarce.labelled_per_task, scarce.video_per_task, scarce.seeds) == (3, 30, 3)
     assert scarce.runs()["enfold+video"] == ("multi-level", True)
+    one = study_plan("scarce-labels", seeds=2, labelled_per_task=1, video_per_task=40, video_ratio=0.75)
+    assert (one.labelled_per_task, one.video_per_task, one.video_ratio, one.seeds) == (1, 40, 0.75, 2)
     with pytest.raises(ValueError, match="study must be one of"):
         study_plan("nope")
+    with pytest.raises(ValueError, match="labelled_per_task belong to the scarce-labels study"):
+        study_plan("ablation", labelled_per_task=1)
+    with pytest.raises(ValueError, match="video_per_task must be at least 1, got 0"):
+        study_plan("scarce-labels", video_per_task=0)
+    with pytest.raises(ValueError, match=r"video_ratio must be in \(0, 1\), got 1.0"):
+        study_plan("scarce-labels", video_ratio=1.0)
 
 
 def test_ablation_study_smoke_end_to_end(tmp_path):
@@ -65,12 +73,14 @@ def test_ablation_study_smoke_end_to_end(tmp_path):
 
 def test_scarce_label_study_smoke_mixes_the_videos(tmp_path, capsys):
     out = tmp_path / "scarce"
-    assert main(["study", "--study", "scarce-labels", "--budget", "smoke", "--seeds", "1", "--output", str(out)]) == 0
+    args = ["study", "--study", "scarce-labels", "--budget", "smoke", "--seeds", "1", "--videos-per-task", "3"]
+    assert main([*args, "--output", str(out)]) == 0
     report = (out / "report.md").read_text()
     assert "| enfold+video |" in report and "Enfold with the videos / action-only" in report
     config = json.loads((out / "runs" / "enfold+video-seed0" / "run_config.json").read_text())["train"]
     assert config["video_datasets"] == [str(out / "pool")] and config["video_ratio"] == 0.5
-    assert "action" not in json.loads((out / "pool" / "meta" / "info.json").read_text())["features"]
+    pool_info = json.loads((out / "pool" / "meta" / "info.json").read_text())
+    assert "action" not in pool_info["features"] and pool_info["total_episodes"] == 3  # one task, --videos-per-task 3
     alone = json.loads((out / "runs" / "enfold-seed0" / "run_config.json").read_text())["train"]
     assert alone["video_datasets"] == []
     assert config["batch_size"] == 2 * alone["batch_size"]  # the videos come on top of the labelled windows

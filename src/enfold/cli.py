@@ -203,7 +203,15 @@ def _train_vae(args: argparse.Namespace) -> int:
 def _study(args: argparse.Namespace) -> int:
     from .study import run_study, study_plan
 
-    run_study(args.output, study_plan(args.study, args.budget, args.seeds))
+    plan = study_plan(
+        args.study,
+        args.budget,
+        args.seeds,
+        labelled_per_task=args.labelled_per_task,
+        video_per_task=args.videos_per_task,
+        video_ratio=args.video_ratio,
+    )
+    run_study(args.output, plan)
     return 0
 
 
@@ -447,6 +455,10 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--output", default="runs/study", help="the study directory (finished stages are reused)")
     study.add_argument("--budget", default="default", help="smoke, default, long, or a factor of default (as the demo)")
     study.add_argument("--seeds", type=int, help="training seeds per run (default 3; smoke 2)")
+    scarce = "scarce-labels only: "
+    study.add_argument("--labelled-per-task", type=int, help=scarce + "labelled demonstrations per task (default 3)")
+    study.add_argument("--videos-per-task", type=int, help=scarce + "action-free videos per task (default 30)")
+    study.add_argument("--video-ratio", type=float, help=scarce + "the videos' share of each batch (default 0.5)")
     study.set_defaults(func=_study)
 
     # the commands of the evaluation, serving, benchmark and analysis parts register their own flags

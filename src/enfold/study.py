@@ -81,11 +81,29 @@ class StudyPlan:
 
 
 def study_plan(
-    kind: str = "ablation", budget: str | float | DemoBudget = "default", seeds: int | None = None
+    kind: str = "ablation",
+    budget: str | float | DemoBudget = "default",
+    seeds: int | None = None,
+    labelled_per_task: int | None = None,
+    video_per_task: int | None = None,
+    video_ratio: float | None = None,
 ) -> StudyPlan:
-    """The plan of `enfold study --study KIND --budget B [--seeds N]` (smoke: 2 seeds, minutes, for tests)."""
+    """The plan of `enfold study --study KIND --budget B [--seeds N]` (smoke: 2 seeds, minutes, for tests).
+
+    The scarce-label study's sizes (labelled demonstrations and action-free videos per task, the videos' share of a
+    batch) default to 3, 30 and 0.5 (smoke: 1, 2); other studies refuse them.
+    """
     if kind not in KINDS:
         raise ValueError(f"study must be one of {KINDS}, got {kind!r}")
+    sizes = {"labelled_per_task": labelled_per_task, "video_per_task": video_per_task, "video_ratio": video_ratio}
+    given = {k: v for k, v in sizes.items() if v is not None}
+    if given and kind != "scarce-labels":
+        raise ValueError(f"{', '.join(given)} belong to the scarce-labels study, not {kind!r}")
+    for key in ("labelled_per_task", "video_per_task"):
+        if key in given and given[key] < 1:
+            raise ValueError(f"{key} must be at least 1, got {given[key]}")
+    if "video_ratio" in given and not 0 < given["video_ratio"] < 1:
+        raise ValueError(f"video_ratio must be in (0, 1), got {given['video_ratio']}")
     plan = resolve_budget(budget)
     smoke = plan.name == "smoke"
     if smoke:  # a study trains and evaluates many runs: one task keeps the smoke study to a minute or two
@@ -96,7 +114,8 @@ def study_plan(
         raise ValueError(f"seeds must be at least 1, got {seeds}")
     if kind in ("ablation", "recipe"):
         return StudyPlan(kind, plan, seeds, psnr_clips_per_task=1 if smoke else 2)
-    return StudyPlan(kind, plan, seeds, labelled_per_task=1 if smoke else 3, video_per_task=2 if smoke else 30)
+    scarce_sizes = {"labelled_per_task": 1 if smoke else 3, "video_per_task": 2 if smoke else 30, **given}
+    return StudyPlan(kind, plan, seeds, **scarce_sizes)
 
 
 def run_study(
