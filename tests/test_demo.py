@@ -26,6 +26,7 @@ def test_every_stage_ran_and_report_is_complete(demo):
     run_config = json.loads((output / "enfold" / "run_config.json").read_text())
     assert run_config["train"]["init_from"].endswith("warmup/checkpoints/step-000002")
     assert json.loads((output / "warmup" / "run_config.json").read_text())["train"]["dataset"].endswith("pool")
+    assert "action" not in json.loads((output / "pool/meta/info.json").read_text())["features"]  # video alone
     assert all(not e["reused"] and e["seconds"] > 0 for e in stages.values())
     # action-only trained and was evaluated in its own process beside the VAE and caches; not counted twice
     lane = [name for name, e in stages.items() if e.get("alongside")]

@@ -105,6 +105,8 @@ def test_generator_warmup_trains_only_the_teacher_and_joint_training_starts_from
 
     warm = train(_config(dataset, tmp_path / "warm", stage="generator-warmup", steps=3, save_every=3))
     assert warm.first["g2r"] == warm.first["action"] == 0.0 < warm.first["r2g"]  # nothing but the generator ran
+    assert warm.control is None and not (tmp_path / "warm" / "control").exists()  # no policy: nothing of it trained
+    assert not (tmp_path / "warm/checkpoints/step-000003/norm_stats.json").exists()  # no state or action was read
     saved = _weights(tmp_path / "warm", 3)
     assert not any(k.startswith("generator.z_proj") for k in saved)  # the video-only generator has no z projection
     optimizer = torch.load(tmp_path / "warm/checkpoints/step-000003/training_state/optimizer.pt", weights_only=True)
@@ -121,6 +123,22 @@ def test_generator_warmup_trains_only_the_teacher_and_joint_training_starts_from
     assert joint.steps == 6 and joint.first["g2r"] > 0 and joint.first["action"] > 0
     with pytest.raises(CheckpointError, match=r"no model\.safetensors"):
         train(_config(dataset, tmp_path / "bad", init_from=str(tmp_path)))
+
+
+def test_generator_warmup_reads_an_action_free_pool_and_resumes(tmp_path):
+    from conftest import TINY_FEATURES
+
+    pool = tmp_path / "pool"
+    write_synthetic_dataset(pool, lengths=(30, 35), features={k: v for k, v in TINY_FEATURES.items() if k != "action"})
+    warm = train(_config(str(pool), tmp_path / "warm", stage="generator-warmup", steps=4, save_every=2))
+    assert warm.steps == 4 and warm.first["r2g"] > 0
+    split = dict(stage="generator-warmup", steps=4, save_every=2)
+    assert train(_config(str(pool), tmp_path / "split", **split, stop_after=2)).steps == 2
+    assert train(_config(str(pool), tmp_path / "split", **split, resume=True)).steps == 4
+    a, b = _weights(tmp_path / "warm", 4), _weights(tmp_path / "split", 4)
+    assert max(float((a[k] - b[k]).abs().max()) for k in a) <= 1e-6  # the resumed warm-up continues exactly
+    with pytest.raises(DatasetError, match=r"needs features \['action'\]"):  # joint training needs the labels
+        train(_config(str(pool), tmp_path / "joint", init_from=str(warm.checkpoint)))
 
 
 def test_existing_run_needs_resume_and_resume_needs_a_checkpoint(dataset, tmp_path):

@@ -202,14 +202,14 @@ def run_demo(
     say(f"enfold demo: budget {plan.name!r} -> {output}")
     data, pool, vae = output / "data", output / "pool", output / "vae"
 
-    def collect(directory: Path, demos: int, offset: int) -> Callable[[], Any]:
+    def collect(directory: Path, demos: int, offset: int, actions: bool = True) -> Callable[[], Any]:
         return lambda: collect_metaworld(
-            directory, demos_per_task=demos, tasks=plan.tasks, seed=seed + offset, workers=plan.workers
+            directory, demos_per_task=demos, tasks=plan.tasks, seed=seed + offset, workers=plan.workers, actions=actions
         )  # at MetaWorld's own step limit: the experts need up to 250 steps
 
     log.run("collect", data.is_dir, collect(data, plan.demos_per_task, 0), say)
-    if plan.pool_demos_per_task:
-        log.run("pool", pool.is_dir, collect(pool, plan.pool_demos_per_task, POOL_SEED_OFFSET), say)
+    if plan.pool_demos_per_task:  # video alone: the teacher's warm-up reads no actions
+        log.run("pool", pool.is_dir, collect(pool, plan.pool_demos_per_task, POOL_SEED_OFFSET, actions=False), say)
     # The action-only policy needs neither the VAE nor the caches: with a lane it trains in a process of its own,
     # one thread beside the one-thread VAE and cache stages (2 cores: ~1.6x the throughput of running them in turn
     # on two threads). Its evaluation waits for the end, where it has both cores.
@@ -233,7 +233,10 @@ def run_demo(
     if plan.warmup_steps_generator:
         warm = output / "warmup"
         log.run(
-            "warmup", lambda: _finished(warm, plan.warmup_steps_generator), lambda: _warmup(output, plan, seed), say
+            "warmup",
+            lambda: _finished(warm, plan.warmup_steps_generator, control=False),
+            lambda: _warmup(output, plan, seed),
+            say,
         )
     for run in RUNS:
         if not (lane and run == "action-only"):  # the lane's training is logged already
@@ -338,16 +341,14 @@ def _cache_dir(dataset: Path) -> str:
     return "cache" if dataset.name == "data" else f"{dataset.name}-cache"
 
 
-def _finished(run_dir: Path, steps: int) -> bool:
-    """A run is finished when its control export exists and its last checkpoint is at the budget's step."""
+def _finished(run_dir: Path, steps: int, control: bool = True) -> bool:
+    """A run is finished when its last checkpoint is at the budget's step and (`control`: all but the generator
+    warm-up, which exports none) its control export exists."""
     from .train.checkpoint import list_checkpoints
 
     checkpoints = list_checkpoints(run_dir)
-    return (
-        (run_dir / "control" / "norm_stats.json").is_file()
-        and bool(checkpoints)
-        and checkpoints[-1].name == f"step-{steps:06d}"
-    )
+    exported = (run_dir / "control" / "norm_stats.json").is_file() or not control
+    return exported and bool(checkpoints) and checkpoints[-1].name == f"step-{steps:06d}"
 
 
 def _train_config(

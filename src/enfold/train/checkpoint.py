@@ -5,6 +5,9 @@
     RUN_DIR/control/                   config.json, model.safetensors (encoder + action head), norm_stats.json
                                        [, env_config.json: how the simulator rendered the training data]
 
+The generator warm-up (`--stage generator-warmup`) reads video alone: its checkpoints have no norm_stats.json and it
+writes no control/ (its encoder and action head never train).
+
 A checkpoint is written into `step-XXXXXX.incomplete` (enfold.io.atomic_directory), every file fsynced, then renamed:
 a crash at any moment leaves the previous checkpoints as they were, and an `.incomplete` directory that is never read.
 """
@@ -101,7 +104,7 @@ def _load_rng(path: Path) -> None:
 def save_checkpoint(
     run_dir: str | Path,
     model: Enfold,
-    normalizer: Normalizer,
+    normalizer: Normalizer | None,
     optimizer: torch.optim.Optimizer,
     scheduler: Any,
     state: TrainingState,
@@ -117,7 +120,8 @@ def save_checkpoint(
         # the same step saved again (a resumed run) replaces it whole
         with atomic_directory(final, replace=True) as tmp:
             model.save_pretrained(tmp, state_dict=model_state)
-            normalizer.save(tmp / "norm_stats.json")
+            if normalizer is not None:  # the generator warm-up reads no states or actions
+                normalizer.save(tmp / "norm_stats.json")
             training = tmp / STATE_DIR
             training.mkdir()
             torch.save(

@@ -194,7 +194,7 @@ class _Run:
     accelerator: Any
     run_dir: Path
     datasets: list[LeRobotDataset]
-    normalizer: Normalizer
+    normalizer: Normalizer | None  # None in the generator warm-up (no states or actions are read)
     windows: torch.utils.data.Dataset  # the labelled windows of every dataset, one after the other
     video_windows: list[EnfoldWindows]  # action-free video, `video_per_batch` windows of each batch
     video_per_batch: int
@@ -247,13 +247,14 @@ def train(cfg: TrainConfig) -> TrainResult:
         if logger:
             logger.close()
     control = None
-    full = _gathered(run, optimizer=False)  # FSDP: every process takes part in gathering the weights
-    if run.main:
-        unwrapped = run.accelerator.unwrap_model(run.ddp_model)
-        ema, weights = (full["ema"], full["model"]) if full else (run.ema, None)
-        records = [recorded_env_config(d) for d in run.datasets]
-        env_config = records[0] if all(r == records[0] for r in records) else None  # simulators that differ: none
-        control = export_control(run.run_dir, unwrapped, run.normalizer, ema, env_config, state_dict=weights)
+    if cfg.stage != "generator-warmup":  # the warm-up exports no control policy: its encoder and head never trained
+        full = _gathered(run, optimizer=False)  # FSDP: every process takes part in gathering the weights
+        if run.main:
+            unwrapped = run.accelerator.unwrap_model(run.ddp_model)
+            ema, weights = (full["ema"], full["model"]) if full else (run.ema, None)
+            records = [recorded_env_config(d) for d in run.datasets]
+            env_config = records[0] if all(r == records[0] for r in records) else None  # simulators differ: none
+            control = export_control(run.run_dir, unwrapped, run.normalizer, ema, env_config, state_dict=weights)
     run.accelerator.wait_for_everyone()
     wall = time.perf_counter() - clock["started"]
     return TrainResult(run.run_dir, state.step, first or {}, last, wall, run.last_checkpoint, control)
@@ -321,8 +322,9 @@ def _prepare(cfg: TrainConfig) -> _Run:
 
     roots = dataset_roots(cfg)
     datasets = [LeRobotDataset(root) for root in roots]
+    labelled = cfg.stage != "generator-warmup"  # the warm-up reads video alone: an action-free pool is enough
     for dataset in datasets:
-        check_dataset_fits(dataset, config)  # before building a model that may have billions of parameters
+        check_dataset_fits(dataset, config, labelled)  # before building a model that may have billions of parameters
     rates = {str(d.root): d.fps for d in datasets}
     if len(set(rates.values())) > 1:
         raise DatasetError(f"datasets of different frame rates {rates}: horizons and strides count frames")
@@ -330,7 +332,9 @@ def _prepare(cfg: TrainConfig) -> _Run:
     latent_caches = _as_tuple(cfg.latent_cache)
     if latent_caches and len(latent_caches) != len(datasets):
         raise ValueError(f"--latent-cache: {len(latent_caches)} caches for {len(datasets)} datasets (one each)")
-    if cfg.resume:
+    if not labelled:
+        normalizer = None  # nothing the warm-up trains reads a state or an action
+    elif cfg.resume:
         normalizer = Normalizer.load(checkpoints[-1] / "norm_stats.json")
     else:
         normalizer = normalizer_from_datasets(datasets, config)  # combined over every dataset of the run
@@ -350,7 +354,7 @@ def _prepare(cfg: TrainConfig) -> _Run:
     for i, each in enumerate(datasets):
         frame_cache = FrameCache(each, config, cfg.frame_cache) if cfg.frame_cache else None
         latent_cache = _open_latent_cache(cfg, each, config, model, latent_caches[i] if latent_caches else None)
-        parts.append(EnfoldWindows(each, config, normalizer, frame_cache=frame_cache, **latent_cache))
+        parts.append(EnfoldWindows(each, config, normalizer, frame_cache, labelled=labelled, **latent_cache))
     windows = parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
     if latent_caches and config.training.random_shift:
         warnings.warn(
