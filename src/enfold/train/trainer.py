@@ -95,6 +95,11 @@ class TrainConfig:
     wandb_project: str | None = None
     progress: bool = True
 
+    @property
+    def generator_warmup(self) -> bool:
+        """The generator warm-up: the generator alone, video-only; nothing reads a state or an action."""
+        return self.stage == "generator-warmup"
+
 
 @dataclass
 class TrainResult:
@@ -120,7 +125,7 @@ def model_config(cfg: TrainConfig) -> EnfoldConfig:
     loss = config.loss
     if cfg.variant:
         loss = dataclasses.replace(loss, variant=cfg.variant)
-    if cfg.stage == "generator-warmup":
+    if cfg.generator_warmup:
         loss = dataclasses.replace(loss, variant="video-only")
     return config.replace(loss=loss)
 
@@ -247,7 +252,7 @@ def train(cfg: TrainConfig) -> TrainResult:
         if logger:
             logger.close()
     control = None
-    if cfg.stage != "generator-warmup":  # the warm-up exports no control policy: its encoder and head never trained
+    if not cfg.generator_warmup:  # the warm-up exports no control policy: its encoder and head never trained
         full = _gathered(run, optimizer=False)  # FSDP: every process takes part in gathering the weights
         if run.main:
             unwrapped = run.accelerator.unwrap_model(run.ddp_model)
@@ -275,7 +280,7 @@ def train_step(run: _Run, stream: Iterator[EnfoldBatch]) -> dict[str, float]:
         with sync, accelerator.autocast():
             noise = _step_generator(cfg.seed, state.step, micro, accelerator.process_index)
             batch = random_shift(batch, run.config.training.random_shift, noise)
-            losses = run.ddp_model(batch, generator=noise, generator_only=cfg.stage == "generator-warmup")
+            losses = run.ddp_model(batch, generator=noise, generator_only=cfg.generator_warmup)
             _stop_if_not_finite(run, losses)
             accelerator.backward(losses.total / cfg.grad_accum)
         for key in sums:
@@ -322,7 +327,7 @@ def _prepare(cfg: TrainConfig) -> _Run:
 
     roots = dataset_roots(cfg)
     datasets = [LeRobotDataset(root) for root in roots]
-    labelled = cfg.stage != "generator-warmup"  # the warm-up reads video alone: an action-free pool is enough
+    labelled = not cfg.generator_warmup  # the warm-up reads video alone: an action-free pool is enough
     for dataset in datasets:
         check_dataset_fits(dataset, config, labelled)  # before building a model that may have billions of parameters
     rates = {str(d.root): d.fps for d in datasets}
@@ -366,7 +371,7 @@ def _prepare(cfg: TrainConfig) -> _Run:
     if EpochOrder.batches_per_epoch(len(windows), world, per_rank - video_per_batch) == 0:
         where = " + ".join(map(str, roots))
         raise DatasetError(f"{where}: {len(windows)} windows cannot fill one batch of {global_batch}")
-    if cfg.stage == "generator-warmup":  # the generator alone trains; nothing else runs (DDP sees no idle weights)
+    if cfg.generator_warmup:  # the generator alone trains; nothing else runs (DDP sees no idle weights)
         for name, module in model.named_children():
             module.requires_grad_(name == "generator")
     if cfg.distributed == "fsdp":
