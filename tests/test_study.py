@@ -84,3 +84,24 @@ def test_scarce_label_study_smoke_mixes_the_videos(tmp_path, capsys):
     alone = json.loads((out / "runs" / "enfold-seed0" / "run_config.json").read_text())["train"]
     assert alone["video_datasets"] == []
     assert config["batch_size"] == 2 * alone["batch_size"]  # the videos come on top of the labelled windows
+
+
+def test_study_trains_runs_side_by_side(tmp_path):
+    out = tmp_path / "recipe"
+    plan = study_plan("recipe", "smoke", seeds=1)
+    with pytest.raises(ValueError, match="parallel must be at least 1, got 0"):
+        run_study(out, plan, progress=False, say=lambda _: None, parallel=0)
+    said = []
+    report = run_study(out, plan, progress=False, say=said.append, parallel=2).read_text()
+    assert "[training] 2 runs, 2 side by side (one torch thread each; no progress bars)" in said
+    stages = json.loads((out / "stages.json").read_text())
+    for name in ("enfold", "action-only"):
+        entry = stages[f"train {name} seed 0"]
+        assert entry["alongside"] == "2 runs side by side" and entry["seconds"] > 0 and not entry["reused"]
+        assert (out / "runs" / f"{name}-seed0" / "control" / "norm_stats.json").is_file()
+        assert not any(f"[train {name} seed 0] reused" in line for line in said)
+        assert f"| {name} |" in report
+    again = []
+    run_study(out, plan, progress=False, say=again.append, parallel=2)
+    assert not any(line.startswith("[training]") for line in again)  # nothing left to train
+    assert "[train enfold seed 0] reused (finished earlier in" in " ".join(again)

@@ -211,7 +211,7 @@ def _study(args: argparse.Namespace) -> int:
         video_per_task=args.videos_per_task,
         video_ratio=args.video_ratio,
     )
-    run_study(args.output, plan)
+    run_study(args.output, plan, parallel=args.parallel)
     return 0
 
 
@@ -455,6 +455,9 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--output", default="runs/study", help="the study directory (finished stages are reused)")
     study.add_argument("--budget", default="default", help="smoke, default, long, or a factor of default (as the demo)")
     study.add_argument("--seeds", type=int, help="training seeds per run (default 3; smoke 2)")
+    study.add_argument(
+        "--parallel", type=int, default=1, help="training runs side by side, one torch thread each (2 on 2 cores)"
+    )
     scarce = "scarce-labels only: "
     study.add_argument("--labelled-per-task", type=int, help=scarce + "labelled demonstrations per task (default 3)")
     study.add_argument("--videos-per-task", type=int, help=scarce + "action-free videos per task (default 30)")

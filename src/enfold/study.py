@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -123,10 +124,17 @@ def run_study(
     plan: StudyPlan,
     progress: bool = True,
     say: Callable[[str], None] = print,
+    parallel: int = 1,
 ) -> Path:
-    """Run (or finish) every stage of the study under `output`; returns the path of report.md."""
+    """Run (or finish) every stage of the study under `output`; returns the path of report.md.
+
+    `parallel` > 1 trains that many runs side by side, each in a spawned process with one torch thread (on 2 cores,
+    two such runs finish sooner than two 2-thread runs one after the other); the other stages run here as before.
+    """
     from .envs.collect import collect_metaworld
 
+    if parallel < 1:
+        raise ValueError(f"parallel must be at least 1, got {parallel}")
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
     settings = output / "study.json"
@@ -162,15 +170,21 @@ def run_study(
             lambda d=output / dataset, c=cache: _cache(d, vae, c),
             say,
         )
-    for seed in range(plan.seeds):
-        for name, (variant, with_video) in plan.runs().items():
-            run_dir = output / "runs" / f"{name}-seed{seed}"
-            log.run(
-                f"train {name} seed {seed}",
-                lambda r=run_dir: _finished(r, budget.train_steps),
-                lambda r=run_dir, v=variant, w=with_video, s=seed: _train(output, r, v, w, plan, s),
-                say,
-            )
+    runs = [
+        (f"train {name} seed {seed}", output / "runs" / f"{name}-seed{seed}", variant, with_video, seed)
+        for seed in range(plan.seeds)
+        for name, (variant, with_video) in plan.runs().items()
+    ]
+    trained = _train_side_by_side(log, output, plan, runs, parallel, say) if parallel > 1 else set()
+    for stage, run_dir, variant, with_video, seed in runs:
+        if stage in trained:
+            continue
+        log.run(
+            stage,
+            lambda r=run_dir: _finished(r, budget.train_steps),
+            lambda r=run_dir, v=variant, w=with_video, s=seed: _train(output, r, v, w, plan, s),
+            say,
+        )
     for seed in range(plan.seeds):
         for name in plan.evaluated():
             run_dir = output / "runs" / f"{name}-seed{seed}"
@@ -197,7 +211,48 @@ def run_study(
     return report
 
 
-def _train(output: Path, run_dir: Path, variant: str, with_video: bool, plan: StudyPlan, seed: int) -> None:
+def _train_side_by_side(
+    log: _StageLog,
+    output: Path,
+    plan: StudyPlan,
+    runs: list[tuple[str, Path, str, bool, int]],
+    parallel: int,
+    say: Callable[[str], None],
+) -> set[str]:
+    """The unfinished training runs, `parallel` at a time, each in a fresh spawned process with one torch thread;
+    a run's stage time is logged when it ends (an interrupted study resumes each run from its last checkpoint).
+    Returns the stage names it trained."""
+    import multiprocessing
+
+    todo = [run for run in runs if not _finished(run[1], plan.budget.train_steps)]
+    if not todo:
+        return set()
+    say(f"[training] {len(todo)} runs, {parallel} side by side (one torch thread each; no progress bars)")
+    jobs = [(str(output), str(run_dir), variant, video, plan, seed) for _, run_dir, variant, video, seed in todo]
+    names = {str(run_dir): stage for stage, run_dir, *_ in todo}
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(min(parallel, len(todo)), maxtasksperchild=1) as pool:
+        for run_dir, seconds in pool.imap_unordered(_train_one_thread, jobs):
+            entry = {"seconds": seconds, "reused": False, "alongside": f"{parallel} runs side by side"}
+            log.record(names[run_dir], {**entry, "finished_at": time.strftime("%Y-%m-%d %H:%M:%S")})
+            say(f"[{names[run_dir]}] done in {seconds:.0f} s (side by side)")
+    return set(names.values())
+
+
+def _train_one_thread(job: tuple[str, str, str, bool, StudyPlan, int]) -> tuple[str, float]:
+    """In a spawned process: one training run with one torch thread."""
+    import torch
+
+    torch.set_num_threads(1)
+    output, run_dir, variant, with_video, plan, seed = job
+    started = time.perf_counter()
+    _train(Path(output), Path(run_dir), variant, with_video, plan, seed, progress=False)
+    return run_dir, time.perf_counter() - started
+
+
+def _train(
+    output: Path, run_dir: Path, variant: str, with_video: bool, plan: StudyPlan, seed: int, progress: bool = True
+) -> None:
     from .train.trainer import train
 
     budget = plan.budget
@@ -217,6 +272,7 @@ def _train(output: Path, run_dir: Path, variant: str, with_video: bool, plan: St
         variant=variant,
         ema_decay=budget.ema_decay,
         latent_cache=str(output / "cache" / "latents") if latents else None,
+        progress=progress,
         **video,
     )
     train(config)
