@@ -227,13 +227,14 @@ def _train_side_by_side(
     todo = [run for run in runs if not _finished(run[1], plan.budget.train_steps)]
     if not todo:
         return set()
-    say(f"[training] {len(todo)} runs, {parallel} side by side (one torch thread each; no progress bars)")
+    lanes = min(parallel, len(todo))  # what runs together: the log says so, not the flag
+    say(f"[training] {len(todo)} runs, {lanes} side by side (one torch thread each; no progress bars)")
     jobs = [(str(output), str(run_dir), variant, video, plan, seed) for _, run_dir, variant, video, seed in todo]
     names = {str(run_dir): stage for stage, run_dir, *_ in todo}
     context = multiprocessing.get_context("spawn")
-    with context.Pool(min(parallel, len(todo)), maxtasksperchild=1) as pool:
+    with context.Pool(lanes, maxtasksperchild=1) as pool:
         for run_dir, seconds in pool.imap_unordered(_train_one_thread, jobs):
-            entry = {"seconds": seconds, "reused": False, "alongside": f"{parallel} runs side by side"}
+            entry = {"seconds": seconds, "reused": False, "alongside": f"{lanes} runs side by side"}
             log.record(names[run_dir], {**entry, "finished_at": time.strftime("%Y-%m-%d %H:%M:%S")})
             say(f"[{names[run_dir]}] done in {seconds:.0f} s (side by side)")
     return set(names.values())
