@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 
-from enfold.demo import BUDGETS, RUNS, STAGE_LOG, resolve_budget, run_demo
+from enfold.demo import BUDGETS, RUNS, STAGE_LOG, _train, resolve_budget, run_demo
+from enfold.io import DirectoryLocked, lock_directory
 
 
 @pytest.fixture(scope="module")
@@ -76,6 +78,14 @@ def test_other_settings_in_the_same_output_are_refused(demo):
     output, _, _ = demo
     with pytest.raises(ValueError, match="other settings"):
         run_demo(output, budget="default", progress=False, say=lambda _: None)
+
+
+def test_one_writer_per_output_and_per_run(demo):
+    output, _, _ = demo
+    with lock_directory(output), pytest.raises(DirectoryLocked, match=f"{output} is in use by pid {os.getpid()}"):
+        run_demo(output, budget="smoke", progress=False, say=lambda _: None)
+    with lock_directory(output / "enfold"), pytest.raises(DirectoryLocked, match="enfold is in use by pid"):
+        _train(output / "enfold", "enfold", resolve_budget("smoke"), 0, progress=False)
 
 
 def test_budgets():

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
 
 from enfold.cli import main
-from enfold.study import paired_bootstrap, run_study, study_plan, verdict
+from enfold.io import DirectoryLocked, lock_directory
+from enfold.study import _train, paired_bootstrap, run_study, study_plan, verdict
 
 
 def test_paired_bootstrap_intervals():
@@ -105,3 +107,9 @@ def test_study_trains_runs_side_by_side(tmp_path):
     run_study(out, plan, progress=False, say=again.append, parallel=2)
     assert not any(line.startswith("[training]") for line in again)  # nothing left to train
     assert "[train enfold seed 0] reused (finished earlier in" in " ".join(again)
+    # one writer each: a second study on this output, and a second trainer of a run (an orphan, say), are refused
+    with lock_directory(out), pytest.raises(DirectoryLocked, match=f"{out} is in use by pid {os.getpid()}"):
+        run_study(out, plan, progress=False, say=lambda _: None)
+    run_dir = out / "runs" / "enfold-seed0"
+    with lock_directory(run_dir), pytest.raises(DirectoryLocked, match="enfold-seed0 is in use by pid"):
+        _train(out, run_dir, "multi-level", False, plan, 0, progress=False)

@@ -180,11 +180,17 @@ def run_demo(
     say: Callable[[str], None] = print,
 ) -> Path:
     """Run (or finish) every stage under `output`; returns the path of report.md."""
-    from .envs.collect import collect_metaworld
+    from .io import lock_directory
 
     plan = resolve_budget(budget)
     output = Path(output)
-    output.mkdir(parents=True, exist_ok=True)
+    with lock_directory(output):  # one demo per output (a second is refused at once, naming the first)
+        return _run_demo(output, plan, seed, progress, say)
+
+
+def _run_demo(output: Path, plan: DemoBudget, seed: int, progress: bool, say: Callable[[str], None]) -> Path:
+    from .envs.collect import collect_metaworld
+
     settings = output / "demo.json"
     wanted = json.loads(json.dumps({"budget": dataclasses.asdict(plan), "seed": seed}))  # as the file holds it
     if settings.is_file():
@@ -279,12 +285,12 @@ def _start_lane(output: Path, plan: DemoBudget, seed: int, say: Callable[[str], 
 
 
 def _lane_main(output: str, plan: DemoBudget, seed: int) -> None:
-    """In the lane's process: one torch thread; messages to lane.log, no progress bars."""
+    """In the lane's process: one torch thread; messages to lane.log, no progress bars; ends with the demo's process."""
     import sys
 
-    import torch
+    from .child import start_child
 
-    torch.set_num_threads(1)
+    start_child(threads=1)
     out = Path(output)
     with open(out / LANE_OUT, "a", buffering=1) as stream:
         sys.stdout = sys.stderr = stream
@@ -399,6 +405,7 @@ def _warmup(output: Path, plan: DemoBudget, seed: int) -> None:
 
 
 def _train(run_dir: Path, variant: str, plan: DemoBudget, seed: int, progress: bool = True) -> None:
+    from .io import lock_directory
     from .train.checkpoint import list_checkpoints
     from .train.trainer import train
 
@@ -407,21 +414,22 @@ def _train(run_dir: Path, variant: str, plan: DemoBudget, seed: int, progress: b
     init_from = None
     if generator and plan.warmup_steps_generator:
         init_from = str(list_checkpoints(output / "warmup")[-1])
-    train(
-        _train_config(
-            output,
-            run_dir,
-            "data",
-            plan.train_steps,
-            plan,
-            seed,
-            variant="multi-level" if variant == "enfold" else variant,
-            ema_decay=plan.ema_decay,
-            latent_cache=str(output / "cache" / "latents") if generator else None,
-            init_from=init_from,
-            progress=progress,
+    with lock_directory(run_dir):  # one writer per run directory, as `enfold train` holds it
+        train(
+            _train_config(
+                output,
+                run_dir,
+                "data",
+                plan.train_steps,
+                plan,
+                seed,
+                variant="multi-level" if variant == "enfold" else variant,
+                ema_decay=plan.ema_decay,
+                latent_cache=str(output / "cache" / "latents") if generator else None,
+                init_from=init_from,
+                progress=progress,
+            )
         )
-    )
 
 
 def _evaluate(control: Path, results: Path, plan: DemoBudget, progress: bool, videos: int = 1) -> None:

@@ -131,12 +131,18 @@ def run_study(
     `parallel` > 1 trains that many runs side by side, each in a spawned process with one torch thread (on 2 cores,
     two such runs finish sooner than two 2-thread runs one after the other); the other stages run here as before.
     """
-    from .envs.collect import collect_metaworld
+    from .io import lock_directory
 
     if parallel < 1:
         raise ValueError(f"parallel must be at least 1, got {parallel}")
     output = Path(output)
-    output.mkdir(parents=True, exist_ok=True)
+    with lock_directory(output):  # one study per output (a second is refused at once, naming the first)
+        return _run_study(output, plan, progress, say, parallel)
+
+
+def _run_study(output: Path, plan: StudyPlan, progress: bool, say: Callable[[str], None], parallel: int) -> Path:
+    from .envs.collect import collect_metaworld
+
     settings = output / "study.json"
     wanted = json.loads(json.dumps(dataclasses.asdict(plan)))
     if settings.is_file() and json.loads(settings.read_text()) != wanted:
@@ -241,10 +247,10 @@ def _train_side_by_side(
 
 
 def _train_one_thread(job: tuple[str, str, str, bool, StudyPlan, int]) -> tuple[str, float]:
-    """In a spawned process: one training run with one torch thread."""
-    import torch
+    """In a spawned process: one training run with one torch thread (ending with the study's process)."""
+    from .child import start_child
 
-    torch.set_num_threads(1)
+    start_child(threads=1)
     output, run_dir, variant, with_video, plan, seed = job
     started = time.perf_counter()
     _train(Path(output), Path(run_dir), variant, with_video, plan, seed, progress=False)
@@ -276,7 +282,10 @@ def _train(
         progress=progress,
         **video,
     )
-    train(config)
+    from .io import lock_directory
+
+    with lock_directory(run_dir):  # one writer per run directory, as `enfold train` holds it
+        train(config)
 
 
 def mixed_batch_size(labelled: int, video_ratio: float) -> int:
