@@ -34,10 +34,10 @@ def test_study_plans():
     assert set(study_plan("recipe").runs()) == {"enfold", "action-only"}
     assert study_plan("ablation").evaluated() == ("multi-level", "single-level", "future-pixels", "action-only")
     scarce = study_plan("scarce-labels", "long")
-    assert (scarce.labelled_per_task, scarce.video_per_task, scarce.seeds) == (3, 30, 3)
+    assert (scarce.labelled_per_task, scarce.video_per_task, scarce.seeds) == (1, 30, 3)
     assert scarce.runs()["enfold+video"] == ("multi-level", True)
-    one = study_plan("scarce-labels", seeds=2, labelled_per_task=1, video_per_task=40, video_ratio=0.75)
-    assert (one.labelled_per_task, one.video_per_task, one.video_ratio, one.seeds) == (1, 40, 0.75, 2)
+    one = study_plan("scarce-labels", seeds=2, labelled_per_task=3, video_per_task=40, video_ratio=0.75)
+    assert (one.labelled_per_task, one.video_per_task, one.video_ratio, one.seeds) == (3, 40, 0.75, 2)
     with pytest.raises(ValueError, match="study must be one of"):
         study_plan("nope")
     with pytest.raises(ValueError, match="labelled_per_task belong to the scarce-labels study"):

@@ -92,7 +92,8 @@ def study_plan(
     """The plan of `enfold study --study KIND --budget B [--seeds N]` (smoke: 2 seeds, minutes, for tests).
 
     The scarce-label study's sizes (labelled demonstrations and action-free videos per task, the videos' share of a
-    batch) default to 3, 30 and 0.5 (smoke: 1, 2); other studies refuse them.
+    batch) default to 1, 30 and 0.5 (smoke: 1, 2); other studies refuse them. One label per task, because at 3 the
+    labels were not scarce at this budget (action-only 50% with 3, 52% with 10; README, "Studies").
     """
     if kind not in KINDS:
         raise ValueError(f"study must be one of {KINDS}, got {kind!r}")
@@ -115,7 +116,7 @@ def study_plan(
         raise ValueError(f"seeds must be at least 1, got {seeds}")
     if kind in ("ablation", "recipe"):
         return StudyPlan(kind, plan, seeds, psnr_clips_per_task=1 if smoke else 2)
-    scarce_sizes = {"labelled_per_task": 1 if smoke else 3, "video_per_task": 2 if smoke else 30, **given}
+    scarce_sizes = {"labelled_per_task": 1, "video_per_task": 2 if smoke else 30, **given}
     return StudyPlan(kind, plan, seeds, **scarce_sizes)
 
 
