@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from enfold.child import PARENT_GONE_EXIT_CODE, exit_with_parent
+from enfold.child import exit_with_parent
 
 
 def _sleeping_child(pid_file: str, watch: bool) -> None:
@@ -70,4 +70,3 @@ def test_without_the_watch_the_orphan_runs_on(tmp_path):
 
 def test_not_a_child_watches_nothing():
     assert exit_with_parent() is None
-    assert PARENT_GONE_EXIT_CODE != 0

@@ -261,6 +261,7 @@ def _train_one_thread(job: tuple[str, str, str, bool, StudyPlan, int]) -> tuple[
 def _train(
     output: Path, run_dir: Path, variant: str, with_video: bool, plan: StudyPlan, seed: int, progress: bool = True
 ) -> None:
+    from .io import lock_directory
     from .train.trainer import train
 
     budget = plan.budget
@@ -283,8 +284,6 @@ def _train(
         progress=progress,
         **video,
     )
-    from .io import lock_directory
-
     with lock_directory(run_dir):  # one writer per run directory, as `enfold train` holds it
         train(config)
 
