@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -10,7 +11,7 @@ import pytest
 
 from enfold.cli import main
 from enfold.io import DirectoryLocked, lock_directory
-from enfold.study import _train, paired_bootstrap, run_study, study_plan, verdict
+from enfold.study import StudyRun, _train, paired_bootstrap, run_study, study_plan, verdict
 
 
 def test_paired_bootstrap_intervals():
@@ -35,7 +36,9 @@ def test_study_plans():
     assert study_plan("ablation").evaluated() == ("multi-level", "single-level", "future-pixels", "action-only")
     scarce = study_plan("scarce-labels", "long")
     assert (scarce.labelled_per_task, scarce.video_per_task, scarce.seeds) == (1, 30, 3)
-    assert scarce.runs()["enfold+video"] == ("multi-level", True)
+    assert scarce.runs()["enfold+video"] == StudyRun("multi-level", with_video=True)
+    assert scarce.runs()["frozen-encoder"] == StudyRun("multi-level", overrides=("loss.lambda_g2r=0",))
+    assert scarce.evaluated() == ("enfold+video", "enfold", "frozen-encoder", "action-only")
     one = study_plan("scarce-labels", seeds=2, labelled_per_task=3, video_per_task=40, video_ratio=0.75)
     assert (one.labelled_per_task, one.video_per_task, one.video_ratio, one.seeds) == (3, 40, 0.75, 2)
     with pytest.raises(ValueError, match="study must be one of"):
@@ -69,8 +72,16 @@ def test_ablation_study_smoke_end_to_end(tmp_path):
     said = []
     run_study(out, plan, progress=False, say=said.append)
     assert sum("reused" in line for line in said) == len(stages) - 1  # all but the report
+    # the seeds may change on a finished study: seed N's runs are the same, so fewer (or as many again) train nothing
+    fewer = []
+    report = run_study(out, study_plan("ablation", "smoke", seeds=1), progress=False, say=fewer.append).read_text()
+    assert "1 training seeds (was 2: its runs are reused)" in fewer[0] and "1 training seeds" in report
+    assert [line for line in fewer if line.endswith("...")] == ["[report] ..."]  # nothing ran but the report
+    assert json.loads((out / "study.json").read_text())["seeds"] == 1
+    run_study(out, plan, progress=False, say=lambda _: None)
+    assert json.loads((out / "study.json").read_text())["seeds"] == 2
     with pytest.raises(ValueError, match="other settings"):
-        run_study(out, study_plan("ablation", "smoke", seeds=1), progress=False, say=lambda _: None)
+        run_study(out, dataclasses.replace(plan, psnr_clips_per_task=2), progress=False, say=lambda _: None)
 
 
 def test_scarce_label_study_smoke_mixes_the_videos(tmp_path, capsys):
@@ -86,6 +97,9 @@ def test_scarce_label_study_smoke_mixes_the_videos(tmp_path, capsys):
     alone = json.loads((out / "runs" / "enfold-seed0" / "run_config.json").read_text())["train"]
     assert alone["video_datasets"] == []
     assert config["batch_size"] == 2 * alone["batch_size"]  # the videos come on top of the labelled windows
+    frozen = json.loads((out / "runs" / "frozen-encoder-seed0" / "run_config.json").read_text())["train"]
+    assert frozen["overrides"] == ["loss.lambda_g2r=0"] and alone["overrides"] == []
+    assert "| frozen-encoder |" in report and "- enfold - frozen-encoder:" in report
 
 
 def test_study_trains_runs_side_by_side(tmp_path):
@@ -112,4 +126,4 @@ def test_study_trains_runs_side_by_side(tmp_path):
         run_study(out, plan, progress=False, say=lambda _: None)
     run_dir = out / "runs" / "enfold-seed0"
     with lock_directory(run_dir), pytest.raises(DirectoryLocked, match="enfold-seed0 is in use by pid"):
-        _train(out, run_dir, "multi-level", False, plan, 0, progress=False)
+        _train(out, run_dir, StudyRun("multi-level"), plan, 0, progress=False)

@@ -4,7 +4,8 @@ paired intervals; and the scarce-label study (few labelled demonstrations, many 
 `ablation`: multi-level (Enfold), single-level, future-pixels and action-only trained on the same data with N
 training seeds each and evaluated closed loop on the same episodes; video-only against Enfold's R2G on imagined-frame
 PSNR over a fixed set of held-out clips. `scarce-labels`: Enfold trained with the action-free videos mixed in
-(`--video-dataset`), Enfold on the labelled demonstrations alone, and action-only on them, the same way.
+(`--video-dataset`), Enfold on the labelled demonstrations alone, the same with its encoder frozen at random (the
+control that says whether G2R's training of U is what helps), and action-only on them, the same way.
 
 Shared stages (data, held-out clips, video pool, VAE, caches) run once; every training run, evaluation and PSNR
 measurement is its own stage under the output, so a re-run reuses what finished and resumes an interrupted training
@@ -54,6 +55,20 @@ BOOTSTRAP_RESAMPLES = 2000
 
 
 @dataclass(frozen=True)
+class StudyRun:
+    """One run of a study: the variant trained, whether the action-free videos are mixed in, and config overrides."""
+
+    variant: str
+    with_video: bool = False
+    overrides: tuple[str, ...] = ()
+
+
+# Enfold with G2R's weight 0: U stays at its random initialisation while the action head on sg(z) and R2G train as
+# in Enfold, so a gain of Enfold over it is what G2R taught the encoder (not the detachment alone).
+FROZEN_ENCODER = StudyRun("multi-level", overrides=("loss.lambda_g2r=0",))
+
+
+@dataclass(frozen=True)
 class StudyPlan:
     """What a study runs: the demo's budget for data, VAE, training and evaluation, and the study's own sizes."""
 
@@ -65,20 +80,21 @@ class StudyPlan:
     video_per_task: int = 30  # scarce-labels: action-free videos per task
     video_ratio: float = 0.5  # scarce-labels: the share of each batch from the videos
 
-    def runs(self) -> dict[str, tuple[str, bool]]:
-        """Run name -> (variant, whether the action-free videos are mixed in)."""
+    def runs(self) -> dict[str, StudyRun]:
+        """Run name -> what it trains."""
         if self.kind == "ablation":
-            return {**{v: (v, False) for v in POLICY_VARIANTS}, "video-only": ("video-only", False)}
+            return {v: StudyRun(v) for v in (*POLICY_VARIANTS, "video-only")}
         if self.kind == "recipe":  # the demo's two policies, over training seeds
-            return {"enfold": ("multi-level", False), "action-only": ("action-only", False)}
+            return {"enfold": StudyRun("multi-level"), "action-only": StudyRun("action-only")}
         return {
-            "enfold+video": ("multi-level", True),
-            "enfold": ("multi-level", False),
-            "action-only": ("action-only", False),
+            "enfold+video": StudyRun("multi-level", with_video=True),
+            "enfold": StudyRun("multi-level"),
+            "frozen-encoder": FROZEN_ENCODER,
+            "action-only": StudyRun("action-only"),
         }
 
     def evaluated(self) -> tuple[str, ...]:
-        return tuple(name for name, (variant, _) in self.runs().items() if variant != "video-only")
+        return tuple(name for name, run in self.runs().items() if run.variant != "video-only")
 
 
 def study_plan(
@@ -146,12 +162,14 @@ def _run_study(output: Path, plan: StudyPlan, progress: bool, say: Callable[[str
 
     settings = output / "study.json"
     wanted = json.loads(json.dumps(dataclasses.asdict(plan)))
-    if settings.is_file() and json.loads(settings.read_text()) != wanted:
+    earlier = json.loads(settings.read_text()) if settings.is_file() else wanted
+    if {**earlier, "seeds": plan.seeds} != wanted:  # the seeds may change: seed N's runs are the same either way
         raise ValueError(f"{output} holds a study with other settings ({settings}); use another --output or remove it")
     settings.write_text(json.dumps(wanted, indent=2) + "\n")
     log = _StageLog(output / "stages.json")
     budget = plan.budget
-    say(f"enfold study {plan.kind}: budget {budget.name!r}, {plan.seeds} training seeds -> {output}")
+    grown = f" (was {earlier['seeds']}: its runs are reused)" if earlier["seeds"] != plan.seeds else ""
+    say(f"enfold study {plan.kind}: budget {budget.name!r}, {plan.seeds} training seeds{grown} -> {output}")
 
     def collect(directory: Path, demos: int, offset: int, actions: bool = True) -> Callable[[], Any]:
         return lambda: collect_metaworld(
@@ -178,18 +196,18 @@ def _run_study(output: Path, plan: StudyPlan, progress: bool, say: Callable[[str
             say,
         )
     runs = [
-        (f"train {name} seed {seed}", output / "runs" / f"{name}-seed{seed}", variant, with_video, seed)
+        (f"train {name} seed {seed}", output / "runs" / f"{name}-seed{seed}", run, seed)
         for seed in range(plan.seeds)
-        for name, (variant, with_video) in plan.runs().items()
+        for name, run in plan.runs().items()
     ]
     trained = _train_side_by_side(log, output, plan, runs, parallel, say) if parallel > 1 else set()
-    for stage, run_dir, variant, with_video, seed in runs:
+    for stage, run_dir, run, seed in runs:
         if stage in trained:
             continue
         log.run(
             stage,
             lambda r=run_dir: _finished(r, budget.train_steps),
-            lambda r=run_dir, v=variant, w=with_video, s=seed: _train(output, r, v, w, plan, s),
+            lambda r=run_dir, w=run, s=seed: _train(output, r, w, plan, s),
             say,
         )
     for seed in range(plan.seeds):
@@ -222,7 +240,7 @@ def _train_side_by_side(
     log: _StageLog,
     output: Path,
     plan: StudyPlan,
-    runs: list[tuple[str, Path, str, bool, int]],
+    runs: list[tuple[str, Path, StudyRun, int]],
     parallel: int,
     say: Callable[[str], None],
 ) -> set[str]:
@@ -236,7 +254,7 @@ def _train_side_by_side(
         return set()
     lanes = min(parallel, len(todo))  # what runs together: the log says so, not the flag
     say(f"[training] {len(todo)} runs, {lanes} side by side (one torch thread each; no progress bars)")
-    jobs = [(str(output), str(run_dir), variant, video, plan, seed) for _, run_dir, variant, video, seed in todo]
+    jobs = [(str(output), str(run_dir), run, plan, seed) for _, run_dir, run, seed in todo]
     names = {str(run_dir): stage for stage, run_dir, *_ in todo}
     context = multiprocessing.get_context("spawn")
     with context.Pool(lanes, maxtasksperchild=1) as pool:
@@ -247,27 +265,25 @@ def _train_side_by_side(
     return set(names.values())
 
 
-def _train_one_thread(job: tuple[str, str, str, bool, StudyPlan, int]) -> tuple[str, float]:
+def _train_one_thread(job: tuple[str, str, StudyRun, StudyPlan, int]) -> tuple[str, float]:
     """In a spawned process: one training run with one torch thread (ending with the study's process)."""
     from .child import start_child
 
     start_child(threads=1)
-    output, run_dir, variant, with_video, plan, seed = job
+    output, run_dir, run, plan, seed = job
     started = time.perf_counter()
-    _train(Path(output), Path(run_dir), variant, with_video, plan, seed, progress=False)
+    _train(Path(output), Path(run_dir), run, plan, seed, progress=False)
     return run_dir, time.perf_counter() - started
 
 
-def _train(
-    output: Path, run_dir: Path, variant: str, with_video: bool, plan: StudyPlan, seed: int, progress: bool = True
-) -> None:
+def _train(output: Path, run_dir: Path, run: StudyRun, plan: StudyPlan, seed: int, progress: bool = True) -> None:
     from .io import lock_directory
     from .train.trainer import train
 
     budget = plan.budget
-    latents = variant not in ("action-only", "future-pixels")  # those two read pixels (the frame cache)
+    latents = run.variant not in ("action-only", "future-pixels")  # those two read pixels (the frame cache)
     video = {}
-    if with_video:
+    if run.with_video:
         video = {"video_datasets": (str(output / "pool"),), "video_ratio": plan.video_ratio}
         video["video_latent_caches"] = (str(output / _cache_dir(output / "pool") / "latents"),)
     config = _train_config(
@@ -277,11 +293,12 @@ def _train(
         budget.train_steps,
         budget,
         seed,
-        batch_size=mixed_batch_size(budget.batch_size, plan.video_ratio) if with_video else None,
-        variant=variant,
+        batch_size=mixed_batch_size(budget.batch_size, plan.video_ratio) if run.with_video else None,
+        variant=run.variant,
         ema_decay=budget.ema_decay,
         latent_cache=str(output / "cache" / "latents") if latents else None,
         progress=progress,
+        overrides=run.overrides,
         **video,
     )
     with lock_directory(run_dir):  # one writer per run directory, as `enfold train` holds it
@@ -417,7 +434,9 @@ def write_study_report(output: str | Path) -> Path:
     elif plan.kind == "scarce-labels":
         ratio = summary["enfold+video"][0] / summary[baseline][0] if summary[baseline][0] > 0 else float("inf")
         lines += [f"Enfold with the videos / action-only: {ratio:.2f}x (aim: >= 2x).", ""]
-        for better, worse in (("enfold+video", "enfold"), ("enfold+video", "action-only"), ("enfold", "action-only")):
+        pairs = [("enfold+video", "enfold"), ("enfold+video", "action-only"), ("enfold", "action-only")]
+        pairs += [("enfold", "frozen-encoder"), ("frozen-encoder", "action-only")]
+        for better, worse in pairs:
             d = paired_bootstrap(success[better][0], success[worse][0])
             lines.append(f"- {better} - {worse}: {_signed(d)}, {verdict(d[1], d[2])}")
         lines.append("")
@@ -499,4 +518,4 @@ def _tuples(budget: dict[str, Any]) -> dict[str, Any]:
     return {k: tuple(v) if isinstance(v, list) else v for k, v in budget.items()}
 
 
-__all__ = ["KINDS", "StudyPlan", "paired_bootstrap", "run_study", "study_plan", "write_study_report"]
+__all__ = ["KINDS", "StudyPlan", "StudyRun", "paired_bootstrap", "run_study", "study_plan", "write_study_report"]
