@@ -89,7 +89,11 @@ def test_scarce_label_study_smoke_mixes_the_videos(tmp_path, capsys):
     args = ["study", "--study", "scarce-labels", "--budget", "smoke", "--seeds", "1", "--videos-per-task", "3"]
     assert main([*args, "--output", str(out)]) == 0
     report = (out / "report.md").read_text()
-    assert "| enfold+video |" in report and "Enfold with the videos / action-only" in report
+    assert (
+        "| enfold+video |" in report
+        and "Enfold with the videos / action-only" in report
+        and "Enfold on the labels alone / action-only" in report
+    )
     config = json.loads((out / "runs" / "enfold+video-seed0" / "run_config.json").read_text())["train"]
     assert config["video_datasets"] == [str(out / "pool")] and config["video_ratio"] == 0.5
     pool_info = json.loads((out / "pool" / "meta" / "info.json").read_text())

@@ -432,8 +432,12 @@ def write_study_report(output: str | Path) -> Path:
             lines.append(f"| {better} > {worse} | {_signed(d)} | {verdict(d[1], d[2])} |")
         lines += ["", *_psnr_section(output, plan), ""]
     elif plan.kind == "scarce-labels":
-        ratio = summary["enfold+video"][0] / summary[baseline][0] if summary[baseline][0] > 0 else float("inf")
-        lines += [f"Enfold with the videos / action-only: {ratio:.2f}x (aim: >= 2x).", ""]
+        ratio = {n: summary[n][0] / summary[baseline][0] if summary[baseline][0] > 0 else float("inf") for n in names}
+        lines += [
+            f"Enfold with the videos / action-only: {ratio['enfold+video']:.2f}x (aim: >= 2x); Enfold on the labels"
+            f" alone / action-only: {ratio['enfold']:.2f}x.",
+            "",
+        ]
         pairs = [("enfold+video", "enfold"), ("enfold+video", "action-only"), ("enfold", "action-only")]
         pairs += [("enfold", "frozen-encoder"), ("frozen-encoder", "action-only")]
         for better, worse in pairs:
