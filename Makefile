@@ -24,10 +24,10 @@ lint: setup
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
 
-# two test processes of one thread each: 2-core CI in ~7 minutes instead of ~9 with one 2-thread process
+# two test processes of one thread each, a whole file at a time in the order tests/conftest.py gives (slowest first)
 TEST_WORKERS ?= 2
 test: lint
-	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS)
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 # the main job: the embedded MetaWorld benchmark end to end (about 20 minutes on 2 CPU cores); DEMO_ARGS for flags
 DEMO_ARGS ?=

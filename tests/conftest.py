@@ -19,6 +19,17 @@ except ImportError:
     collect_ignore = ["interop"]
 
 
+# The slowest files first (measured with --durations): `make test` hands each xdist worker a whole file
+# (--dist loadfile, so a module's fixture is built once) when it runs low, so the long files start at once and the
+# short ones fill in at the end instead of one worker finishing a long file alone. Order only, for CI time.
+SLOWEST_FILES = ("test_study.py", "test_training.py", "test_demo.py", "test_collect.py")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(SLOWEST_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
+
+
 def sampled_preset(name: str = "tiny"):
     """The preset with its action flow sampled from N(0, I) (the tiny preset's chunks start from 0, one per
     observation): for tests of noise streams, seeds and reseeding."""

@@ -7,6 +7,7 @@ import os
 
 import pytest
 
+from enfold.bench.machine import CpuTimes
 from enfold.demo import BUDGETS, RUNS, STAGE_LOG, _train, resolve_budget, run_demo
 from enfold.io import DirectoryLocked, lock_directory
 
@@ -37,6 +38,11 @@ def test_every_stage_ran_and_report_is_complete(demo):
     in_total = sum(e["seconds"] for n, e in stages.items() if n not in lane and n != "report")
     assert f"| **total** | **{in_total:.0f}** |" in report.read_text()
     text = report.read_text()
+    # each stage's wall time comes with the host's share of the CPU meanwhile (Linux: /proc/stat's steal)
+    if CpuTimes.now() is not None:
+        assert all("cpu_steal" in e for e in stages.values()), stages  # None where no clock tick passed
+        assert all(0.0 <= stages[name]["cpu_steal"] <= 1.0 for name in ("collect", "vae", *RUNS)), stages
+        assert "% of the CPU time during the" in text and "| CPU taken by the host |" in text
     for run in RUNS:
         results = json.loads((output / "eval" / run / "results.json").read_text())
         assert results["overall"]["episodes"] == len(BUDGETS["smoke"].tasks) * BUDGETS["smoke"].episodes_per_task

@@ -11,7 +11,7 @@ import pytest
 
 from enfold.cli import main
 from enfold.io import DirectoryLocked, lock_directory
-from enfold.study import StudyRun, _train, paired_bootstrap, run_study, study_plan, verdict
+from enfold.study import StudyRun, _train, longest_first, paired_bootstrap, run_study, study_plan, verdict
 
 
 def test_paired_bootstrap_intervals():
@@ -49,6 +49,18 @@ def test_study_plans():
         study_plan("scarce-labels", video_per_task=0)
     with pytest.raises(ValueError, match=r"video_ratio must be in \(0, 1\), got 1.0"):
         study_plan("scarce-labels", video_ratio=1.0)
+    # side by side, the pool takes the longest runs first: every seed's video run, then the rest, action-only last
+    stages = [(f"{name} seed {seed}", None, run, seed) for seed in range(2) for name, run in scarce.runs().items()]
+    assert [stage for stage, *_ in longest_first(stages)] == [
+        "enfold+video seed 0",
+        "enfold+video seed 1",
+        "enfold seed 0",
+        "frozen-encoder seed 0",
+        "enfold seed 1",
+        "frozen-encoder seed 1",
+        "action-only seed 0",
+        "action-only seed 1",
+    ]
 
 
 def test_ablation_study_smoke_end_to_end(tmp_path):

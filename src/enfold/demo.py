@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from .bench.machine import CpuTimes, cpu_name, steal_share
 from .io import write_text_atomic
 
 STAGES = ("collect", "pool", "vae", "cache", "warmup", "enfold", "action-only", "eval", "imagine", "report")
@@ -137,6 +138,31 @@ def stage_seconds(entry: dict[str, Any]) -> str:
     return f"{entry['seconds']:.0f}" if "seconds" in entry else "not timed (another process)"
 
 
+def stolen(entry: dict[str, Any]) -> str:
+    """ ", 40% of the CPU taken by the host" where the host took at least 5% meanwhile, else nothing."""
+    share = entry.get("cpu_steal")
+    return f", {100 * share:.0f}% of the CPU taken by the host" if share is not None and share >= 0.05 else ""
+
+
+def steal_cell(entry: dict[str, Any]) -> str:
+    """The host's share of the CPU during a stage, for a report table ("" where it was not measured)."""
+    share = entry.get("cpu_steal")
+    return "" if share is None else f"{100 * share:.0f}%"
+
+
+def steal_summary(stages: dict[str, dict[str, Any]]) -> str:
+    """The host's share of the CPU over the timed stages, weighted by wall time: what a wall time was measured
+    under (a virtual machine whose host runs other guests on its cores is slower for that alone)."""
+    timed = [e for e in stages.values() if e.get("cpu_steal") is not None and e.get("seconds")]
+    if not timed:
+        return "CPU steal: not measured (no /proc/stat, or stages written before it was recorded)."
+    share = sum(e["cpu_steal"] * e["seconds"] for e in timed) / sum(e["seconds"] for e in timed)
+    return (
+        f"Machine: {cpu_name()}, {os.cpu_count()} CPUs. The host took {100 * share:.0f}% of the CPU time during "
+        f"the {len(timed)} stages this machine timed (steal, /proc/stat): wall times scale with what is left."
+    )
+
+
 class _StageLog:
     """stages.json: per stage, its wall time and whether this invocation ran it or reused it."""
 
@@ -156,12 +182,17 @@ class _StageLog:
             self._save()
             return
         say(f"[{name}] ...")
-        started = time.perf_counter()
+        started, cpu = time.perf_counter(), CpuTimes.now()
         work()
         seconds = time.perf_counter() - started
-        self.entries[name] = {"seconds": seconds, "reused": False, "finished_at": time.strftime("%Y-%m-%d %H:%M:%S")}
+        self.entries[name] = {
+            "seconds": seconds,
+            "reused": False,
+            "finished_at": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "cpu_steal": steal_share(cpu, CpuTimes.now()),  # the host's share of the CPU meanwhile (None: unknown)
+        }
         self._save()
-        say(f"[{name}] done in {seconds:.0f} s")
+        say(f"[{name}] done in {seconds:.0f} s{stolen(self.entries[name])}")
 
     def record(self, name: str, entry: dict[str, Any]) -> None:
         """An entry written by another log (the lane's)."""
@@ -302,7 +333,7 @@ def _join_lane(lane: Any, output: Path, log: _StageLog, say: Callable[[str], Non
     """Wait for the lane, then copy its stage times into the demo's log (marked as run alongside)."""
     if lane.is_alive():
         say("[action-only lane] waiting for it to finish ...")
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), CpuTimes.now()
     lane.join()
     waited = time.perf_counter() - started
     if lane.exitcode != 0:
@@ -312,7 +343,7 @@ def _join_lane(lane: Any, output: Path, log: _StageLog, say: Callable[[str], Non
         )
     for name, entry in json.loads((output / LANE_LOG).read_text()).items():
         log.record(name, {**entry, "alongside": "vae, cache"})
-    log.record("wait for the lane", {"seconds": waited, "reused": False})
+    log.record("wait for the lane", {"seconds": waited, "reused": False, "cpu_steal": steal_share(cpu, CpuTimes.now())})
     say("[action-only lane] done")
 
 
@@ -508,16 +539,17 @@ def write_report(output: str | Path) -> Path:
         f"episodes per task, the same seeds for both policies, {_chunking(results[RUNS[0]]['settings'])}.",
         "",
     ]
-    lines += ["## Stages", "", "| stage | wall time (s) | this invocation |", "|---|---:|---|"]
+    lines += ["## Stages", "", "| stage | wall time (s) | CPU taken by the host | this invocation |"]
+    lines += ["|---|---:|---:|---|"]
     for name, entry in stages.items():
         if name == "report":
             continue
         how = "reused" if entry.get("reused") else "ran"
         if entry.get("alongside"):
             how += f", alongside {entry['alongside']} (not in the total)"
-        lines.append(f"| {name} | {stage_seconds(entry)} | {how} |")
+        lines.append(f"| {name} | {stage_seconds(entry)} | {steal_cell(entry)} | {how} |")
     total = sum(e.get("seconds", 0.0) for n, e in stages.items() if n != "report" and not e.get("alongside"))
-    lines += [f"| **total** | **{total:.0f}** | |", ""]
+    lines += [f"| **total** | **{total:.0f}** | | |", "", steal_summary(stages), ""]
 
     lines += ["## Closed-loop success (MetaWorld MT10)", ""]
     lines += [_success_table(results), ""]

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from .bench.machine import CpuTimes, steal_share
 from .demo import (
     DemoBudget,
     _cache,
@@ -36,6 +37,9 @@ from .demo import (
     _train_vae,
     resolve_budget,
     stage_seconds,
+    steal_cell,
+    steal_summary,
+    stolen,
 )
 
 KINDS = ("ablation", "recipe", "scarce-labels")
@@ -249,7 +253,7 @@ def _train_side_by_side(
     Returns the stage names it trained."""
     import multiprocessing
 
-    todo = [run for run in runs if not _finished(run[1], plan.budget.train_steps)]
+    todo = longest_first([run for run in runs if not _finished(run[1], plan.budget.train_steps)])
     if not todo:
         return set()
     lanes = min(parallel, len(todo))  # what runs together: the log says so, not the flag
@@ -258,22 +262,36 @@ def _train_side_by_side(
     names = {str(run_dir): stage for stage, run_dir, *_ in todo}
     context = multiprocessing.get_context("spawn")
     with context.Pool(lanes, maxtasksperchild=1) as pool:
-        for run_dir, seconds in pool.imap_unordered(_train_one_thread, jobs):
-            entry = {"seconds": seconds, "reused": False, "alongside": f"{lanes} runs side by side"}
+        for run_dir, seconds, steal in pool.imap_unordered(_train_one_thread, jobs):
+            entry = {"seconds": seconds, "reused": False, "alongside": f"{lanes} runs side by side", "cpu_steal": steal}
             log.record(names[run_dir], {**entry, "finished_at": time.strftime("%Y-%m-%d %H:%M:%S")})
-            say(f"[{names[run_dir]}] done in {seconds:.0f} s (side by side)")
+            say(f"[{names[run_dir]}] done in {seconds:.0f} s (side by side{stolen(entry)})")
     return set(names.values())
 
 
-def _train_one_thread(job: tuple[str, str, StudyRun, StudyPlan, int]) -> tuple[str, float]:
-    """In a spawned process: one training run with one torch thread (ending with the study's process)."""
+def relative_cost(run: StudyRun) -> float:
+    """A run's training time relative to Enfold's, as measured on 2 cores (1-label study, one thread each):
+    mixed-in videos double the batch (about 1.7x), action-only runs no generator (about 0.5x)."""
+    cost = 0.5 if run.variant == "action-only" else 1.0
+    return 2 * cost if run.with_video else cost
+
+
+def longest_first(runs: list[tuple[str, Path, StudyRun, int]]) -> list[tuple[str, Path, StudyRun, int]]:
+    """The training stages in the order the side-by-side pool takes them: the longest first (in plan order among
+    equals), so the last run to finish is a short one and no lane idles beside a long run at the end."""
+    return sorted(runs, key=lambda entry: -relative_cost(entry[2]))
+
+
+def _train_one_thread(job: tuple[str, str, StudyRun, StudyPlan, int]) -> tuple[str, float, float | None]:
+    """In a spawned process: one training run with one torch thread (ending with the study's process). Returns
+    the run's directory, its wall time and the host's share of the CPU meanwhile."""
     from .child import start_child
 
     start_child(threads=1)
     output, run_dir, run, plan, seed = job
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), CpuTimes.now()
     _train(Path(output), Path(run_dir), run, plan, seed, progress=False)
-    return run_dir, time.perf_counter() - started
+    return run_dir, time.perf_counter() - started, steal_share(cpu, CpuTimes.now())
 
 
 def _train(output: Path, run_dir: Path, run: StudyRun, plan: StudyPlan, seed: int, progress: bool = True) -> None:
@@ -452,10 +470,10 @@ def write_study_report(output: str | Path) -> Path:
         cells = [f"{100 * success[n][0][:, cols].mean():.0f}%" for n in names]
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     lines += ["", f"![success per run]({_plot(output, names, summary, success, tasks, keys)})", ""]
-    lines += ["## Stages", "", "| stage | wall time (s) |", "|---|---:|"]
-    lines += [f"| {n} | {stage_seconds(e)} |" for n, e in stages.items() if n != "report"]
+    lines += ["## Stages", "", "| stage | wall time (s) | CPU taken by the host |", "|---|---:|---:|"]
+    lines += [f"| {n} | {stage_seconds(e)} | {steal_cell(e)} |" for n, e in stages.items() if n != "report"]
     total = sum(e.get("seconds", 0.0) for n, e in stages.items() if n != "report")
-    lines += [f"| **total** | **{total:.0f}** |", ""]
+    lines += [f"| **total** | **{total:.0f}** | |", "", steal_summary(stages), ""]
     report = output / "report.md"
     report.write_text("\n".join(lines))
     return report

@@ -25,7 +25,6 @@ import argparse
 import contextlib
 import json
 import os
-import platform
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
@@ -36,6 +35,7 @@ import numpy as np
 import torch
 
 from ..models.config import PRESETS, get_preset
+from .machine import cpu_name
 
 PATHS: tuple[str, ...] = ("enfold", "enfold-uncached", "generator-in-the-loop", "imagine-then-act")
 SLOW_PATHS: tuple[str, ...] = ("generator-in-the-loop", "imagine-then-act")
@@ -120,13 +120,7 @@ def _default_dtype(dtype: torch.dtype) -> Iterator[None]:
 def device_name(device: torch.device) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    return cpu_name()
 
 
 def _check(options: LatencyOptions) -> None:

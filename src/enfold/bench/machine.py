@@ -1,0 +1,52 @@
+"""What a wall time was measured on: the CPU's name and the share of CPU time the host took (steal).
+
+On a virtual machine the hypervisor may run other guests on this one's cores; Linux counts that time as `steal` in
+/proc/stat. A stage that took twice as long while half the CPU was stolen is not slower code, so the demo and the
+study record the steal share beside each stage's wall time."""
+
+from __future__ import annotations
+
+import dataclasses
+import platform
+from pathlib import Path
+
+PROC_STAT = Path("/proc/stat")
+
+
+def cpu_name() -> str:
+    """The CPU's model name (/proc/cpuinfo), or what `platform` knows off Linux."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+@dataclasses.dataclass(frozen=True)
+class CpuTimes:
+    """All CPUs' time since boot, in clock ticks: the part the host took (steal) and the whole."""
+
+    steal: int
+    total: int
+
+    @classmethod
+    def now(cls, stat: Path = PROC_STAT) -> CpuTimes | None:
+        """The aggregate `cpu` line of /proc/stat; None where there is none (not Linux, or a kernel without steal)."""
+        try:
+            first = stat.read_text().splitlines()[0].split()
+        except (OSError, IndexError):
+            return None
+        # cpu user nice system idle iowait irq softirq steal [guest guest_nice]: guest time is already in user
+        if first[0] != "cpu" or len(first) < 9:
+            return None
+        ticks = [int(value) for value in first[1:9]]
+        return cls(steal=ticks[7], total=sum(ticks))
+
+
+def steal_share(before: CpuTimes | None, after: CpuTimes | None) -> float | None:
+    """The share of CPU time the host took between two readings (0 on bare metal); None if either is missing."""
+    if before is None or after is None or after.total <= before.total:
+        return None
+    return (after.steal - before.steal) / (after.total - before.total)
