@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import time
 
 import numpy as np
 import pytest
@@ -133,6 +134,11 @@ def test_study_trains_runs_side_by_side(tmp_path):
         assert (out / "runs" / f"{name}-seed0" / "control" / "norm_stats.json").is_file()
         assert not any(f"[train {name} seed 0] reused" in line for line in said)
         assert f"| {name} |" in report
+    # the two runs overlap: the report's total counts the pool's wall time once, not each run's
+    pool = stages["training side by side"]
+    assert pool["seconds"] >= max(stages[f"train {name} seed 0"]["seconds"] for name in ("enfold", "action-only"))
+    counted = sum(e["seconds"] for n, e in stages.items() if n != "report" and not e.get("alongside"))
+    assert f"| **total** | **{counted:.0f}** |" in report and "(side by side, not in the total)" in report
     again = []
     run_study(out, plan, progress=False, say=again.append, parallel=2)
     assert not any(line.startswith("[training]") for line in again)  # nothing left to train
@@ -143,3 +149,18 @@ def test_study_trains_runs_side_by_side(tmp_path):
     run_dir = out / "runs" / "enfold-seed0"
     with lock_directory(run_dir), pytest.raises(DirectoryLocked, match="enfold-seed0 is in use by pid"):
         _train(out, run_dir, StudyRun("multi-level"), plan, 0, progress=False)
+
+
+def test_side_by_side_wall_time_adds_up_over_invocations():
+    from enfold.bench.machine import CpuTimes
+    from enfold.study import _add_wall
+
+    before = CpuTimes.now()
+    time.sleep(0.1)  # clock ticks pass (10 ms each), so the share since `before` is known
+    first = _add_wall(None, 10.0, before)
+    assert first["seconds"] == 10.0 and not first["reused"]
+    resumed = _add_wall({"seconds": 10.0, "cpu_steal": 0.5}, 30.0, before)  # a resumed study trains again
+    assert resumed["seconds"] == 40.0
+    if before is not None:  # Linux: weighted by time, 10 s at 50% and 30 s at this machine's share (0-100%)
+        assert 0 <= first["cpu_steal"] <= 1 and 0.125 <= resumed["cpu_steal"] <= 0.875
+    assert _add_wall({"seconds": 10.0, "cpu_steal": 0.5}, 30.0, None)["cpu_steal"] is None  # unknown stays unknown

@@ -47,6 +47,7 @@ POLICY_VARIANTS = ("multi-level", "single-level", "future-pixels", "action-only"
 # LIBERO average success (the paper's supervision ablation) and R2G imagined-frame PSNR (dB)
 PAPER_SUCCESS = {"multi-level": 97.8, "single-level": 96.3, "future-pixels": 96.0, "action-only": 94.9}
 PAPER_PSNR = {"multi-level": 27.27, "video-only": 25.92}
+SIDE_BY_SIDE = "training side by side"  # the stage log's entry for the --parallel pool's own wall time
 ORDERINGS = (
     ("multi-level", "single-level"),
     ("single-level", "future-pixels"),
@@ -261,12 +262,25 @@ def _train_side_by_side(
     jobs = [(str(output), str(run_dir), run, plan, seed) for _, run_dir, run, seed in todo]
     names = {str(run_dir): stage for stage, run_dir, *_ in todo}
     context = multiprocessing.get_context("spawn")
+    started, cpu = time.perf_counter(), CpuTimes.now()
     with context.Pool(lanes, maxtasksperchild=1) as pool:
         for run_dir, seconds, steal in pool.imap_unordered(_train_one_thread, jobs):
             entry = {"seconds": seconds, "reused": False, "alongside": f"{lanes} runs side by side", "cpu_steal": steal}
             log.record(names[run_dir], {**entry, "finished_at": time.strftime("%Y-%m-%d %H:%M:%S")})
             say(f"[{names[run_dir]}] done in {seconds:.0f} s (side by side{stolen(entry)})")
+    log.record(SIDE_BY_SIDE, _add_wall(log.entries.get(SIDE_BY_SIDE), time.perf_counter() - started, cpu))
     return set(names.values())
+
+
+def _add_wall(earlier: dict[str, Any] | None, seconds: float, cpu: CpuTimes | None) -> dict[str, Any]:
+    """The side-by-side training's wall time, added up over the invocations that trained (a resumed or extended
+    study trains in several), with the host's share of the CPU weighted by each one's time."""
+    steal = steal_share(cpu, CpuTimes.now())
+    earlier = earlier or {"seconds": 0.0, "cpu_steal": steal}
+    total = earlier["seconds"] + seconds
+    shares = (earlier.get("cpu_steal"), steal)
+    weighted = None if None in shares else (shares[0] * earlier["seconds"] + shares[1] * seconds) / total
+    return {"seconds": total, "reused": False, "cpu_steal": weighted, "finished_at": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
 def relative_cost(run: StudyRun) -> float:
@@ -471,8 +485,15 @@ def write_study_report(output: str | Path) -> Path:
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     lines += ["", f"![success per run]({_plot(output, names, summary, success, tasks, keys)})", ""]
     lines += ["## Stages", "", "| stage | wall time (s) | CPU taken by the host |", "|---|---:|---:|"]
-    lines += [f"| {n} | {stage_seconds(e)} | {steal_cell(e)} |" for n, e in stages.items() if n != "report"]
-    total = sum(e.get("seconds", 0.0) for n, e in stages.items() if n != "report")
+    # runs trained side by side overlap: the total counts the pool's wall time, once (an output from before the
+    # pool was timed has only the runs' own times, which the total then adds up)
+    overlap = SIDE_BY_SIDE in stages
+    for name, entry in stages.items():
+        if name != "report":
+            aside = " (side by side, not in the total)" if overlap and entry.get("alongside") else ""
+            lines.append(f"| {name} | {stage_seconds(entry)}{aside} | {steal_cell(entry)} |")
+    counted = [e for n, e in stages.items() if n != "report" and not (overlap and e.get("alongside"))]
+    total = sum(e.get("seconds", 0.0) for e in counted)
     lines += [f"| **total** | **{total:.0f}** | |", "", steal_summary(stages), ""]
     report = output / "report.md"
     report.write_text("\n".join(lines))
