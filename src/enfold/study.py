@@ -279,7 +279,8 @@ def _add_wall(earlier: dict[str, Any] | None, seconds: float, cpu: CpuTimes | No
     earlier = earlier or {"seconds": 0.0, "cpu_steal": steal}
     total = earlier["seconds"] + seconds
     shares = (earlier.get("cpu_steal"), steal)
-    weighted = None if None in shares else (shares[0] * earlier["seconds"] + shares[1] * seconds) / total
+    known = None not in shares and total > 0
+    weighted = (shares[0] * earlier["seconds"] + shares[1] * seconds) / total if known else None
     return {"seconds": total, "reused": False, "cpu_steal": weighted, "finished_at": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
