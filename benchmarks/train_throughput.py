@@ -12,12 +12,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import resource
-import time
 
 import torch
 
 from enfold import Enfold, EnfoldBatch, get_preset
-from enfold.bench.machine import CpuTimes, cpu_name, steal_share
+from enfold.bench.machine import Interval, cpu_name
 
 
 def random_batch(config, batch_size: int, generator: torch.Generator) -> EnfoldBatch:
@@ -48,14 +47,14 @@ def measure(model: Enfold, batch: EnfoldBatch, steps: int) -> tuple[float, float
     hook = model.generator.register_forward_hook(lambda *_: calls.append(1))
     for step in range(steps + 2):
         if step == 2:  # two warm-up steps
-            start, cpu, calls[:] = time.perf_counter(), CpuTimes.now(), []
+            clock, calls[:] = Interval(), []
         losses = model(batch, generator=torch.Generator().manual_seed(step))
         optimizer.zero_grad(set_to_none=True)
         losses.total.backward()
         optimizer.step()
-    elapsed = time.perf_counter() - start
+    elapsed, steal = clock.seconds(), clock.steal()
     hook.remove()
-    return steps * batch.state.shape[0] / elapsed, len(calls) / steps, steal_share(cpu, CpuTimes.now())
+    return steps * batch.state.shape[0] / elapsed, len(calls) / steps, steal
 
 
 def main() -> None:

@@ -152,15 +152,15 @@ def test_study_trains_runs_side_by_side(tmp_path):
 
 
 def test_side_by_side_wall_time_adds_up_over_invocations():
-    from enfold.bench.machine import CpuTimes
+    from enfold.bench.machine import Interval
     from enfold.study import _add_wall
 
-    before = CpuTimes.now()
-    time.sleep(0.1)  # clock ticks pass (10 ms each), so the share since `before` is known
-    first = _add_wall(None, 10.0, before)
+    clock = Interval()
+    time.sleep(0.1)  # clock ticks pass (10 ms each), so the share since the start is known
+    first = _add_wall(None, 10.0, clock.steal())
     assert first["seconds"] == 10.0 and not first["reused"]
-    resumed = _add_wall({"seconds": 10.0, "cpu_steal": 0.5}, 30.0, before)  # a resumed study trains again
+    resumed = _add_wall({"seconds": 10.0, "cpu_steal": 0.5}, 30.0, clock.steal())  # a resumed study trains again
     assert resumed["seconds"] == 40.0
-    if before is not None:  # Linux: weighted by time, 10 s at 50% and 30 s at this machine's share (0-100%)
+    if clock.cpu is not None:  # Linux: weighted by time, 10 s at 50% and 30 s at this machine's share (0-100%)
         assert 0 <= first["cpu_steal"] <= 1 and 0.125 <= resumed["cpu_steal"] <= 0.875
     assert _add_wall({"seconds": 10.0, "cpu_steal": 0.5}, 30.0, None)["cpu_steal"] is None  # unknown stays unknown

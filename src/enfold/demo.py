@@ -35,7 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .bench.machine import CpuTimes, cpu_name, steal_share
+from .bench.machine import Interval, cpu_name
 from .io import write_text_atomic
 
 STAGES = ("collect", "pool", "vae", "cache", "warmup", "enfold", "action-only", "eval", "imagine", "report")
@@ -182,14 +182,14 @@ class _StageLog:
             self._save()
             return
         say(f"[{name}] ...")
-        started, cpu = time.perf_counter(), CpuTimes.now()
+        clock = Interval()
         work()
-        seconds = time.perf_counter() - started
+        seconds = clock.seconds()
         self.entries[name] = {
             "seconds": seconds,
             "reused": False,
             "finished_at": time.strftime("%Y-%m-%d %H:%M:%S"),
-            "cpu_steal": steal_share(cpu, CpuTimes.now()),  # the host's share of the CPU meanwhile (None: unknown)
+            "cpu_steal": clock.steal(),  # the host's share of the CPU meanwhile (None: unknown)
         }
         self._save()
         say(f"[{name}] done in {seconds:.0f} s{stolen(self.entries[name])}")
@@ -333,9 +333,8 @@ def _join_lane(lane: Any, output: Path, log: _StageLog, say: Callable[[str], Non
     """Wait for the lane, then copy its stage times into the demo's log (marked as run alongside)."""
     if lane.is_alive():
         say("[action-only lane] waiting for it to finish ...")
-    started, cpu = time.perf_counter(), CpuTimes.now()
+    clock = Interval()
     lane.join()
-    waited = time.perf_counter() - started
     if lane.exitcode != 0:
         raise RuntimeError(
             f"the action-only lane failed (exit code {lane.exitcode}); its messages are in {output / LANE_OUT}. "
@@ -343,7 +342,7 @@ def _join_lane(lane: Any, output: Path, log: _StageLog, say: Callable[[str], Non
         )
     for name, entry in json.loads((output / LANE_LOG).read_text()).items():
         log.record(name, {**entry, "alongside": "vae, cache"})
-    log.record("wait for the lane", {"seconds": waited, "reused": False, "cpu_steal": steal_share(cpu, CpuTimes.now())})
+    log.record("wait for the lane", {"seconds": clock.seconds(), "reused": False, "cpu_steal": clock.steal()})
     say("[action-only lane] done")
 
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from .bench.machine import CpuTimes, steal_share
+from .bench.machine import Interval
 from .demo import (
     DemoBudget,
     _cache,
@@ -262,26 +262,25 @@ def _train_side_by_side(
     jobs = [(str(output), str(run_dir), run, plan, seed) for _, run_dir, run, seed in todo]
     names = {str(run_dir): stage for stage, run_dir, *_ in todo}
     context = multiprocessing.get_context("spawn")
-    started, cpu = time.perf_counter(), CpuTimes.now()
+    clock = Interval()
     with context.Pool(lanes, maxtasksperchild=1) as pool:
         for run_dir, seconds, steal in pool.imap_unordered(_train_one_thread, jobs):
             entry = {"seconds": seconds, "reused": False, "alongside": f"{lanes} runs side by side", "cpu_steal": steal}
             log.record(names[run_dir], {**entry, "finished_at": time.strftime("%Y-%m-%d %H:%M:%S")})
             say(f"[{names[run_dir]}] done in {seconds:.0f} s (side by side{stolen(entry)})")
-    log.record(SIDE_BY_SIDE, _add_wall(log.entries.get(SIDE_BY_SIDE), time.perf_counter() - started, cpu))
+    log.record(SIDE_BY_SIDE, _add_wall(log.entries.get(SIDE_BY_SIDE), clock.seconds(), clock.steal()))
     return set(names.values())
 
 
-def _add_wall(earlier: dict[str, Any] | None, seconds: float, cpu: CpuTimes | None) -> dict[str, Any]:
+def _add_wall(earlier: dict[str, Any] | None, seconds: float, steal: float | None) -> dict[str, Any]:
     """The side-by-side training's wall time, added up over the invocations that trained (a resumed or extended
     study trains in several), with the host's share of the CPU weighted by each one's time."""
-    steal = steal_share(cpu, CpuTimes.now())
-    earlier = earlier or {"seconds": 0.0, "cpu_steal": steal}
-    total = earlier["seconds"] + seconds
-    shares = (earlier.get("cpu_steal"), steal)
-    known = None not in shares and total > 0
-    weighted = (shares[0] * earlier["seconds"] + shares[1] * seconds) / total if known else None
-    return {"seconds": total, "reused": False, "cpu_steal": weighted, "finished_at": time.strftime("%Y-%m-%d %H:%M:%S")}
+    if earlier:
+        before, total = earlier.get("cpu_steal"), earlier["seconds"] + seconds
+        known = before is not None and steal is not None and total > 0
+        steal = (before * earlier["seconds"] + steal * seconds) / total if known else None
+        seconds = total
+    return {"seconds": seconds, "reused": False, "cpu_steal": steal, "finished_at": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
 def relative_cost(run: StudyRun) -> float:
@@ -304,9 +303,9 @@ def _train_one_thread(job: tuple[str, str, StudyRun, StudyPlan, int]) -> tuple[s
 
     start_child(threads=1)
     output, run_dir, run, plan, seed = job
-    started, cpu = time.perf_counter(), CpuTimes.now()
+    clock = Interval()
     _train(Path(output), Path(run_dir), run, plan, seed, progress=False)
-    return run_dir, time.perf_counter() - started, steal_share(cpu, CpuTimes.now())
+    return run_dir, clock.seconds(), clock.steal()
 
 
 def _train(output: Path, run_dir: Path, run: StudyRun, plan: StudyPlan, seed: int, progress: bool = True) -> None:

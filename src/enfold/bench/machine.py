@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import platform
+import time
 from pathlib import Path
 
 PROC_STAT = Path("/proc/stat")
@@ -50,3 +51,17 @@ def steal_share(before: CpuTimes | None, after: CpuTimes | None) -> float | None
     if before is None or after is None or after.total <= before.total:
         return None
     return (after.steal - before.steal) / (after.total - before.total)
+
+
+@dataclasses.dataclass(frozen=True)
+class Interval:
+    """A stretch of wall time from its creation: how long it has run, and the host's share of the CPU meanwhile."""
+
+    started: float = dataclasses.field(default_factory=time.perf_counter)
+    cpu: CpuTimes | None = dataclasses.field(default_factory=CpuTimes.now)
+
+    def seconds(self) -> float:
+        return time.perf_counter() - self.started
+
+    def steal(self) -> float | None:
+        return steal_share(self.cpu, CpuTimes.now())
