@@ -133,11 +133,14 @@ class _CountingPolicy:
     horizon = 32
 
     def __init__(self) -> None:
-        self.observed_steps, self.seeds = [], []
+        self.observed_steps, self.seeds, self.resets = [], [], 0
         self.last_timing = type("T", (), {"model_ms": 1.0, "total_ms": 2.0})()
 
     def reseed(self, seed: int) -> None:
         self.seeds.append(seed)
+
+    def reset(self) -> None:
+        self.resets += 1
 
     def infer(self, observation: dict) -> np.ndarray:
         self.observed_steps.append(int(observation["views"]["cam"][0, 0, 0]))
@@ -149,6 +152,7 @@ def test_loop_executes_the_first_k_actions_of_each_chunk_and_stops_at_success():
     env, policy, frames = _ScriptedEnv(succeed_at=23), _CountingPolicy(), []
     record = run_episode(policy, env, seed=1_000_007, replan=10, max_steps=100, frames=frames)
     assert record.success and record.length == 23 and record.chunks == 3 and policy.seeds == [1_000_007]
+    assert policy.resets == 1  # the state history starts over with the episode
     assert policy.observed_steps == [0, 10, 20]  # each chunk from the latest observation
     assert [tuple(a) for a in env.actions] == [(c, p) for c in range(3) for p in range(10)][:23]
     assert len(frames) == 24 and [int(f["cam"][0, 0, 0]) for f in frames] == list(range(24))

@@ -327,7 +327,8 @@ def test_remote_backend_over_the_openpi_client(monkeypatch, control_dir):
     env = FakeTaskEnv(step_lim=50)
     run_episode(robotwin, model, env)
     sent = client.requests[0]
-    assert set(sent) == {"views", "state", "instruction", "seed"} and sent["instruction"] == env.instruction
+    assert set(sent) == {"views", "state", "instruction", "seed", "reset"} and sent["instruction"] == env.instruction
+    assert [r["reset"] for r in client.requests] == [True, False, False]  # the episode starts with the first chunk
     assert {k: v.shape for k, v in sent["views"].items()} == PAPER_VIEWS  # the server's views, resized here
     assert len(client.requests) == 3 and env.take_action_cnt == 50 and client.resets >= 1
     seeds = [r["seed"] for r in client.requests]

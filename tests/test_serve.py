@@ -101,11 +101,11 @@ class CountingPolicy:
         if not gated:
             self.release.set()
 
-    def infer(self, observation):
+    def infer(self, observation, history=None):
         self.calls += 1
         self.entered.set()
         assert self.release.wait(60), "the test never released the inference"
-        return self._policy.infer(observation)
+        return self._policy.infer(observation, history)
 
     def __getattr__(self, name):
         return getattr(self._policy, name)

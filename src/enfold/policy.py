@@ -6,6 +6,11 @@ the encoder and the action head, and maps the chunk back to the robot's action s
 bounds (`enfold.processor.Processor`: the same preprocessing as training). Observations are plain numpy:
 ``{"views": {name: uint8 (H, W, 3)}, "state": (S,), "instruction": str}``, or a batch of them with a leading
 dimension; camera images of another size are fitted to the view's by the config's `data.image_fit`.
+
+An export whose action head reads a state history (`temporal.state_history` K > 1) gets the state of this call and
+those of the K - 1 calls before it, which the policy keeps (`StateHistory`; a caller that replans every
+`replan_steps` frames, as training assumed, gives exactly the training windows' history). Call `reset()` when an
+episode starts; the first call after it repeats its state into the past, as training windows do at an episode's start.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import numpy as np
 import torch
 
 from .data.stats import Normalizer
+from .history import StateHistory
 from .models.config import check_noise_scale
 from .models.enfold import CONFIG_NAME, CONTROL, WEIGHTS_NAME, Enfold
 from .models.text_encoder import MemoTextEncoder
@@ -80,6 +86,7 @@ class ControlPolicy:
         # None: the export's own (action_head.noise_scale); a value here overrides it for this policy
         self.noise_scale = config.action_head.noise_scale if noise_scale is None else check_noise_scale(noise_scale)
         self.action_bounds = self.processor.action_bounds
+        self.history = StateHistory(config.temporal.state_history)  # this policy's own session (see `infer`)
         self.last_timing: ChunkTiming | None = None
 
     @classmethod
@@ -130,18 +137,28 @@ class ControlPolicy:
     def horizon(self) -> int:
         return self.config.temporal.action_horizon
 
+    @property
+    def state_history(self) -> int:
+        """How many states the action head reads: this call's and those of the calls before it."""
+        return self.config.temporal.state_history
+
     def reseed(self, seed: int) -> None:
         """Restart the action head's noise stream (evaluation reseeds per episode, for reproducible rollouts)."""
         self.generator.manual_seed(seed)
 
-    def infer(self, observation: Mapping[str, Any]) -> np.ndarray:
-        """Action chunk(s) in the dataset's action units: (horizon, A), or (B, horizon, A) for a batch."""
+    def reset(self) -> None:
+        """An episode starts: forget the states of the last one (a no-op for an action head without a history)."""
+        self.history.reset()
+
+    def infer(self, observation: Mapping[str, Any], history: StateHistory | None = None) -> np.ndarray:
+        """Action chunk(s) in the dataset's action units: (horizon, A), or (B, horizon, A) for a batch. `history`:
+        the session's own states (a server keeps one per connection); None: this policy's (`reset()` clears it)."""
         started = time.perf_counter()
         views, state, instruction, batched = self._parse(observation)
         device = self.model.device
         model_started = time.perf_counter()
         views_t = {k: torch.from_numpy(v).to(device) for k, v in views.items()}
-        state_t = torch.from_numpy(self.processor.normalize_state(state))
+        state_t = torch.from_numpy((history or self.history).extend(self.processor.normalize_state(state)))
         noise = self.model.action_head.initial_noise(state_t.shape[0], self.generator, self.noise_scale)
         observation_t = {"views": views_t, "state": state_t}
         chunk = self.model.act(observation_t, instruction, noise=noise, generator=self.generator)

@@ -198,7 +198,7 @@ def _run(options: LatencyOptions, log: Callable[[str], None]) -> dict[str, Any]:
         v.name: torch.randint(0, 256, (b, 3, v.height, v.width), dtype=torch.uint8, generator=generator)
         for v in config.views
     }
-    state = torch.randn(b, config.action_head.state_dim, generator=generator)
+    state = torch.randn(b, config.state_input_dim, generator=generator)
     text = TextFeatures(
         pooled=torch.randn(b, config.text.pooled_dim, generator=generator),
         tokens=torch.randn(b, options.text_tokens, config.text.token_dim, generator=generator),

@@ -1,6 +1,8 @@
 """Enfold training windows over a LeRobot dataset.
 
-One window at frame t of an episode: the current frame of every view, the instruction, the state at t, the action
+One window at frame t of an episode: the current frame of every view, the instruction, the state at t (with
+`temporal.state_history` K > 1: the states at t - (K-1) r, ..., t - r, t, r = replan_steps, clamped to the episode's
+first frame, concatenated oldest first: what `ControlPolicy` gives the action head at control time), the action
 chunk a[t : t + H] (indices past the episode end repeat its last action and are flagged in `action_is_pad`), and the
 generator's clip [t, t + s, ..., t + F*s] (F = future frames / stride; past the end the last frame repeats). Over a
 latent cache a window holds the clip's VAE latents instead and decodes only frame t.
@@ -38,13 +40,23 @@ class WindowIndices:
     actions: np.ndarray  # (H,) clamped to the episode
     action_is_pad: np.ndarray  # (H,) bool
     clip: np.ndarray  # (1 + F,) current frame first, clamped to the episode
+    states: np.ndarray  # (K,) the state history, oldest first, the current frame last, clamped to frame 0
 
 
-def window_indices(t: int, episode_length: int, action_horizon: int, future_frames: int, stride: int) -> WindowIndices:
+def window_indices(
+    t: int,
+    episode_length: int,
+    action_horizon: int,
+    future_frames: int,
+    stride: int,
+    state_history: int = 1,
+    history_stride: int = 1,
+) -> WindowIndices:
     steps = t + np.arange(action_horizon)
     clip = t + stride * np.arange(1 + future_frames // stride)
+    states = np.maximum(t - history_stride * np.arange(state_history - 1, -1, -1), 0)
     last = episode_length - 1
-    return WindowIndices(np.minimum(steps, last), steps > last, np.minimum(clip, last))
+    return WindowIndices(np.minimum(steps, last), steps > last, np.minimum(clip, last), states)
 
 
 def check_dataset_fits(dataset: LeRobotDataset, config: EnfoldConfig, labelled: bool = True) -> None:
@@ -197,9 +209,11 @@ class EnfoldWindows(torch.utils.data.Dataset):
         ds, cfg = self.dataset, self.config
         episode = ds.episode(int(ds.episode_of_frame[index]))
         t = int(ds.frame_in_episode[index])
+        tc = cfg.temporal
         idx = window_indices(
-            t, episode.length, cfg.temporal.action_horizon, cfg.temporal.video_future_frames, cfg.temporal.video_stride
-        )
+            t, episode.length, tc.action_horizon, tc.video_future_frames, tc.video_stride, tc.state_history,
+            tc.replan_steps,
+        )  # fmt: skip
         # frame t only when latents are cached or the objective reads no future (action-only)
         frames = idx.clip if self.latent_cache is None and _reads_future_clip(cfg) else idx.clip[:1]
         views, video = {}, {}
@@ -221,7 +235,7 @@ class EnfoldWindows(torch.utils.data.Dataset):
         return {
             "views": views,
             **clip_input,
-            "state": torch.from_numpy(self.state[index]),
+            "state": torch.from_numpy(self.state[episode.start + idx.states].reshape(-1)),
             "actions": torch.from_numpy(self.actions[episode.start + idx.actions]),
             "action_is_pad": torch.from_numpy(idx.action_is_pad | (not self.labelled)),
             "action_labelled": self.labelled,

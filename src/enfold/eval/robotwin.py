@@ -103,6 +103,7 @@ class LocalBackend:
 
     def reset(self, episode: int) -> None:
         self.policy.reseed(self.seed + episode)  # reproducible rollouts: one noise stream per episode
+        self.policy.reset()  # and no states of the last episode in the action head's history
 
 
 class RemoteBackend:
@@ -140,7 +141,8 @@ class RemoteBackend:
         return int(state) & (2**63 - 1)
 
     def infer(self, observation: Mapping[str, Any]) -> np.ndarray:
-        response = self.client.infer({**observation, "seed": self.request_seed()})
+        # reset: the server's state history for this connection starts over with an episode's first chunk
+        response = self.client.infer({**observation, "seed": self.request_seed(), "reset": self.chunk == 0})
         self.chunk += 1
         if not isinstance(response, Mapping) or "actions" not in response:
             got = sorted(map(str, response)) if isinstance(response, Mapping) else type(response).__name__

@@ -173,6 +173,7 @@ def run_episode(
     """
     started = time.perf_counter()
     policy.reseed(seed)
+    policy.reset()  # a new episode: no states of the last one in the action head's history
     observation = env.reset(seed)
     view_shapes = policy.view_shapes
     check_views(observation, view_shapes, f"task {env.task!r}")
@@ -255,6 +256,7 @@ def warm_up(policy: Any, instruction: str = "warm up") -> None:
         "instruction": instruction,
     }
     policy.infer(observation)
+    policy.reset()
 
 
 class EpisodeRunner:

@@ -24,9 +24,15 @@ Context = list[tuple[torch.Tensor, torch.Tensor]]
 
 class ActionHead(nn.Module):
     def __init__(
-        self, config: ActionHeadConfig, z_dim: int, horizon: int, z_grid: tuple[int, int] | None = None
+        self,
+        config: ActionHeadConfig,
+        z_dim: int,
+        horizon: int,
+        z_grid: tuple[int, int] | None = None,
+        state_history: int = 1,
     ) -> None:
-        """`z_grid`: (rows, columns) of z's patch tokens, needed when `config.z_merge` > 1."""
+        """`z_grid`: (rows, columns) of z's patch tokens, needed when `config.z_merge` > 1; `state_history`: how many
+        proprioceptive states (oldest first, concatenated) the state token reads."""
         super().__init__()
         k = config.z_merge
         if k != 1 and (z_grid is None or k < 1 or z_grid[0] % k or z_grid[1] % k):
@@ -36,7 +42,7 @@ class ActionHead(nn.Module):
         self.z_grid = z_grid
         self.schedule = FlowSchedule(config.num_train_timesteps, config.flow_shift)
         self.z_proj = nn.Linear(z_dim * k * k, config.hidden_size)
-        self.state_proj = nn.Linear(config.state_dim, config.hidden_size)
+        self.state_proj = nn.Linear(config.state_dim * state_history, config.hidden_size)
         self.time_embed = TimeEmbedding(config.time_embed_dim, config.hidden_size)
         self.action_in = nn.Linear(config.action_dim, config.hidden_size)
         self.blocks = nn.ModuleList(
@@ -50,7 +56,8 @@ class ActionHead(nn.Module):
         return rope_angles(positions, self.config.hidden_size // self.config.num_heads)
 
     def _prefix(self, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """[z tokens (merged k x k), state token] projected to the head's width. z: (B, N, z_dim); state: (B, S)."""
+        """[z tokens (merged k x k), state token] projected to the head's width. z: (B, N, z_dim); state: (B, S) with
+        S = state_dim x state_history."""
         k = self.config.z_merge
         if k > 1:
             b, _, d = z.shape

@@ -143,6 +143,9 @@ class TemporalConfig:
     video_future_frames: int = 32  # raw future frames covered by the generator's clip
     video_stride: int = 4  # temporal subsampling of that future before the VAE
     replan_steps: int = 10  # actions executed before replanning
+    # Proprioceptive states the action head reads: the current one and the K - 1 before it, `replan_steps` frames
+    # apart, which are the states a policy was given at its previous calls (before an episode's start: its first).
+    state_history: int = 1
 
     @property
     def vae_future_frames(self) -> int:
@@ -237,6 +240,11 @@ class EnfoldConfig:
     def encoder_grid(self) -> tuple[int, int]:
         h, w = self.canvas_size
         return h // self.encoder.patch_size, w // self.encoder.patch_size
+
+    @property
+    def state_input_dim(self) -> int:
+        """Width of the state the action head reads: `state_history` proprioceptive states, oldest first."""
+        return self.action_head.state_dim * self.temporal.state_history
 
     @property
     def latent_frames(self) -> int:
@@ -429,6 +437,10 @@ def _validate(config: EnfoldConfig) -> None:
     check_noise_scale(config.action_head.noise_scale, f"{name}: action_head.noise_scale")
     if not 0 < t.replan_steps <= t.action_horizon:
         raise ValueError(f"{name}: replan_steps must be in 1..{t.action_horizon}")
+    if t.state_history < 1:
+        raise ValueError(
+            f"{name}: temporal.state_history must be at least 1 (the current state), got {t.state_history}"
+        )
     if enc.hidden_size % enc.num_heads:
         raise ValueError(f"{name}: encoder hidden_size {enc.hidden_size} not divisible by {enc.num_heads} heads")
     for head_name in ("prediction_head", "action_head"):

@@ -57,6 +57,12 @@ def check_checkpoint_format(weights: str | Path) -> None:
         )
 
 
+def _history_note(config: EnfoldConfig) -> str:
+    """What a state of the wrong width should have been, where the action head reads a state history."""
+    k = config.temporal.state_history
+    return f" ({k} states of {config.action_head.state_dim} concatenated, oldest first)" if k > 1 else ""
+
+
 @dataclass
 class EnfoldBatch:
     """One batch of training windows. Images are float in [0, 1] (or uint8), channels first.
@@ -67,7 +73,7 @@ class EnfoldBatch:
     """
 
     views: Mapping[str, torch.Tensor]
-    state: torch.Tensor  # (B, state_dim)
+    state: torch.Tensor  # (B, state_dim x temporal.state_history): the state history, oldest first
     actions: torch.Tensor  # (B, horizon, action_dim)
     instruction: list[str] | None = None
     text: TextFeatures | None = None  # precomputed instruction features (skips the text encoder)
@@ -140,7 +146,9 @@ class Enfold(nn.Module):
         )
         c = config
         self.encoder = PredictiveEncoder(c.encoder, c.text.pooled_dim, c.canvas_size, multi_level=has_prediction_head)
-        self.action_head = ActionHead(c.action_head, c.encoder.hidden_size, c.temporal.action_horizon, c.encoder_grid)
+        self.action_head = ActionHead(
+            c.action_head, c.encoder.hidden_size, c.temporal.action_horizon, c.encoder_grid, c.temporal.state_history
+        )
         if "prediction_head" in self.components:
             self.prediction_head = PredictionHead(
                 c.prediction_head, c.multi_level_dim, c.g2r_target_dim, c.encoder_grid, c.generator_grid
@@ -310,7 +318,7 @@ class Enfold(nn.Module):
         cfg = self.config
         self._check_views(batch.views)
         batch_size = batch.state.shape[0]
-        self._check_vector(batch.state, cfg.action_head.state_dim, "state", 2)
+        self._check_vector(batch.state, cfg.state_input_dim, "state" + _history_note(cfg), 2)
         self._check_vector(batch.actions, cfg.action_head.action_dim, "actions", 3)
         if batch.actions.shape[:2] != (batch_size, cfg.temporal.action_horizon):
             raise ValueError(
@@ -399,7 +407,8 @@ class Enfold(nn.Module):
         if state is not None:
             state = torch.as_tensor(np.asarray(state) if not torch.is_tensor(state) else state).float()
             state = state.unsqueeze(0) if state.ndim == 1 else state
-            self._check_vector(state, self.config.action_head.state_dim, "observation['state']", 2)
+            name = "observation['state']" + _history_note(self.config)
+            self._check_vector(state, self.config.state_input_dim, name, 2)
             state = state.to(self.device)
         return self.canvas(views), state, batch_size
 

@@ -5,7 +5,8 @@ Two graphs of fixed batch, float32:
 
 - ``encoder.onnx``: ``canvas`` (B, 3, H, W) in [0, 1] (the views tiled on the preset's canvas, see config.json
   ``views``; the ImageNet normalization is inside the graph) and ``text_pooled`` (B, pooled_dim) -> ``z``.
-- ``action_head.onnx``: ``z``, ``state`` (B, state_dim, normalized with norm_stats.json) and ``noise``
+- ``action_head.onnx``: ``z``, ``state`` (B, state_dim x temporal.state_history: the normalized states of this call and
+  the calls before it, oldest first, as `ControlPolicy` gives them; norm_stats.json) and ``noise``
   (B, horizon, action_dim) ~ N(0, I) times config.json's ``action_head.noise_scale`` -> ``actions`` (B, horizon,
   action_dim) in the normalized action space: the prefix context computed once and the Euler loop unrolled
   (`euler_steps` steps, sigmas baked in).
@@ -145,7 +146,7 @@ def export_onnx(
         return {
             "canvas": processor.canvas(views),
             "text_pooled": torch.randn(batch, config.text.pooled_dim, generator=generator),
-            "state": torch.randn(batch, head.state_dim, generator=generator),
+            "state": torch.randn(batch, config.state_input_dim, generator=generator),
             "noise": torch.randn(batch, config.temporal.action_horizon, head.action_dim, generator=generator),
         }
 
@@ -231,7 +232,8 @@ def export_onnx(
         "preprocessing": {**processor.describe(), "code": "enfold.processor.Processor (as ControlPolicy runs it)"},
         "text_encoder": f"not exported: run {config.text.source!r} in PyTorch (enfold.models.text_encoder) once per "
         "instruction and feed its pooled output as text_pooled",
-        "state": f"normalized with norm_stats.json ({config.data.state_key}), as ControlPolicy does",
+        "state": f"normalized with norm_stats.json ({config.data.state_key}), as ControlPolicy does"
+        + (f"; {config.temporal.state_history} states, oldest first" if config.temporal.state_history > 1 else ""),
         "actions": f"normalized action space: unnormalize with norm_stats.json ({config.data.action_key}) and clamp to "
         "its min/max (Processor.actions)",
         "verification": {

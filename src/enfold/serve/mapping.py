@@ -1,9 +1,9 @@
-"""Which keys of a request feed which input of the policy (views, state, instruction, seed).
+"""Which keys of a request feed which input of the policy (views, state, instruction, seed, episode start).
 
 Two request layouts are accepted; a request holding the key ``"views"`` uses the first, any other the second:
 
 - enfold-native: ``{"views": {view name: uint8 (H, W, 3)}, "state": (S,), "instruction": str, ["seed": int]}``,
-  exactly what `ControlPolicy.infer` takes;
+  exactly what `ControlPolicy.infer` takes, plus ``"reset": true`` on an episode's first request;
 - mapped (openpi-style flat keys), by an `ObservationMapping`. The default serves openpi's LIBERO clients unchanged:
   ``observation/image`` -> the preset's first view, ``observation/wrist_image`` -> its second view,
   ``observation/<view name>`` -> any further view, ``observation/state`` -> state, ``prompt`` -> instruction.
@@ -44,12 +44,15 @@ def _keys(request: Mapping) -> str:
 class ObservationMapping:
     """Request keys of the mapped layout: ``views`` pairs (request key, view name), None for the default rule;
     ``state`` keys are concatenated in order (DROID sends joint and gripper positions apart); ``seed`` names an
-    optional integer that restarts the action noise for that request (None: never read)."""
+    optional integer that restarts the action noise for that request (None: never read); ``reset`` names an
+    optional boolean that starts an episode: the connection's state history is cleared before the request (None:
+    never read; a new connection starts empty)."""
 
     views: tuple[tuple[str, str], ...] | None = None
     state: tuple[str, ...] = ("observation/state",)
     instruction: str = "prompt"
     seed: str | None = "seed"
+    reset: str | None = "reset"
 
     def __post_init__(self) -> None:
         if self.views is not None:
@@ -64,9 +67,12 @@ class ObservationMapping:
             raise ValueError(f"observation mapping: state must be one or more request keys, got {self.state!r}")
         if not isinstance(self.instruction, str) or not self.instruction:
             raise ValueError(f"observation mapping: instruction must be a request key, got {self.instruction!r}")
-        if self.seed is not None and (not isinstance(self.seed, str) or not self.seed):
-            raise ValueError(f"observation mapping: seed must be a request key or None, got {self.seed!r}")
-        roles = [*(k for k, _ in self.views or ()), *self.state, self.instruction, *([self.seed] if self.seed else [])]
+        for name in ("seed", "reset"):
+            key = getattr(self, name)
+            if key is not None and (not isinstance(key, str) or not key):
+                raise ValueError(f"observation mapping: {name} must be a request key or None, got {key!r}")
+        optional = [k for k in (self.seed, self.reset) if k]
+        roles = [*(k for k, _ in self.views or ()), *self.state, self.instruction, *optional]
         if NATIVE_VIEWS in roles:
             raise ValueError(f"observation mapping: {NATIVE_VIEWS!r} is reserved (it selects the native layout)")
         if len(set(roles)) != len(roles):
@@ -76,13 +82,15 @@ class ObservationMapping:
 
     @classmethod
     def from_dict(cls, spec: Mapping[str, Any]) -> ObservationMapping:
-        """From ``{"views": {key: view}, "state": key | [keys], "instruction": key, "seed": key | null}``; absent
-        fields keep their defaults."""
+        """From ``{"views": {key: view}, "state": key | [keys], "instruction": key, "seed": key | null, "reset": key |
+        null}``; absent fields keep their defaults."""
         if not isinstance(spec, Mapping):
             raise ValueError(f"observation mapping must be a JSON object, got {type(spec).__name__}")
-        unknown = set(spec) - {"views", "state", "instruction", "seed"}
+        unknown = set(spec) - {"views", "state", "instruction", "seed", "reset"}
         if unknown:
-            raise ValueError(f"observation mapping: unknown fields {sorted(unknown)} (views, state, instruction, seed)")
+            raise ValueError(
+                f"observation mapping: unknown fields {sorted(unknown)} (views, state, instruction, seed, reset)"
+            )
         fields: dict[str, Any] = {}
         if "views" in spec:
             views = spec["views"]
@@ -92,7 +100,7 @@ class ObservationMapping:
         if "state" in spec:
             state = spec["state"]
             fields["state"] = (state,) if isinstance(state, str) else tuple(state) if isinstance(state, list) else state
-        for name in ("instruction", "seed"):
+        for name in ("instruction", "seed", "reset"):
             if name in spec:
                 fields[name] = spec[name]
         return cls(**fields)
@@ -120,6 +128,7 @@ class ObservationMapping:
             "state": list(self.state),
             "instruction": self.instruction,
             "seed": self.seed,
+            "reset": self.reset,
         }
 
     def view_keys(self, view_names: Sequence[str]) -> tuple[tuple[str, str], ...]:
@@ -179,6 +188,17 @@ class ObservationMapping:
             "instruction": _instruction(found[instruction_key], instruction_key),
         }
         return observation, self._seed(request)
+
+    def starts_episode(self, request: Mapping) -> bool:
+        """Whether the request's ``reset`` key says an episode starts with it (absent: it does not)."""
+        value = _MISSING if self.reset is None else _lookup(request, self.reset)
+        if value is _MISSING:
+            return False
+        if isinstance(value, np.ndarray) and value.ndim == 0:
+            value = value[()]
+        if not isinstance(value, (bool, np.bool_)):
+            raise RequestError(f"{self.reset!r} must be a boolean (true: an episode starts), got {value!r}"[:200])
+        return bool(value)
 
     def _seed(self, request: Mapping) -> int | None:
         seed = _MISSING if self.seed is None else _lookup(request, self.seed)

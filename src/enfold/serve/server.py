@@ -13,7 +13,9 @@ it) works against this server unchanged. The protocol:
   either layout of `mapping`: enfold-native ``{"views": {name: image}, "state", "instruction"}``, or flat keys mapped
   by an `ObservationMapping` (``--obs-map JSON|FILE``), by default openpi's LIBERO keys: ``observation/image`` ->
   first view, ``observation/wrist_image`` -> second view, ``observation/<view name>`` -> any further view,
-  ``observation/state`` -> state, ``prompt`` -> instruction, ``seed`` -> optional seed. Images are uint8 (H, W, 3): at
+  ``observation/state`` -> state, ``prompt`` -> instruction, ``seed`` -> optional seed, ``reset`` -> optional
+  episode start (for an action head that reads a state history, metadata ``state_history`` > 1: each connection
+  keeps the states of its own requests; ``reset: true`` clears them). Images are uint8 (H, W, 3): at
   the view's size (the metadata lists them), or any other, which is fitted to it as training fitted the dataset's
   frames (`enfold.processor`; the metadata's ``image_fit``: resize, or centre-crop then resize). The reply is one
   binary frame ``{"actions": float32 (horizon, action_dim), "policy_timing": {"infer_ms", "model_ms"},
@@ -59,6 +61,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
+from ..history import StateHistory
 from .mapping import ObservationMapping, RequestError
 from .wire import WireError, pack, unpack
 
@@ -147,6 +150,11 @@ class LogLimiter:
             del self._keys[key]
 
 
+def _state_history(policy: Any) -> int:
+    """How many states the policy's action head reads (1 for policies that keep none)."""
+    return int(getattr(policy, "state_history", 1))
+
+
 def _client(address: Any) -> str:
     """A client's address without its port (a reconnecting client gets a new port each time)."""
     return str(address[0]) if isinstance(address, tuple) and address else str(address)
@@ -228,6 +236,9 @@ class PolicyServer:
             # how a camera image becomes a view of that size (enfold.processor.fit_image): "resize" or "crop"
             "image_fit": policy.config.data.image_fit,
             "state_dim": int(policy.state_dim),
+            # > 1: the action head also reads the states of this connection's previous requests (send reset: true
+            # with an episode's first request)
+            "state_history": _state_history(policy),
             "action_dim": int(policy.action_dim),
             "action_horizon": int(policy.config.temporal.action_horizon),
             "observation_mapping": self.mapping.to_dict(list(self.view_shapes)),
@@ -249,15 +260,17 @@ class PolicyServer:
     def _warm_up(self) -> None:
         started = time.perf_counter()
         for _ in range(self.warmup_steps):
-            self.policy.infer(self._dummy_observation())
+            self.policy.infer(self._dummy_observation(), StateHistory(_state_history(self.policy)))
         self.policy.reseed(self.seed)  # the served stream starts where a freshly loaded policy's would
         logger.info("warmed up with %d inferences in %.0f ms", self.warmup_steps, (time.perf_counter() - started) * 1e3)
 
-    def _infer(self, observation: dict[str, Any], seed: int | None, queued: float) -> tuple[np.ndarray, dict, dict]:
+    def _infer(
+        self, observation: dict[str, Any], seed: int | None, queued: float, history: StateHistory
+    ) -> tuple[np.ndarray, dict, dict]:
         started = time.perf_counter()
         if seed is not None:
             self.policy.reseed(seed)
-        actions = np.ascontiguousarray(self.policy.infer(observation), dtype=np.float32)
+        actions = np.ascontiguousarray(self.policy.infer(observation, history), dtype=np.float32)
         timing = self.policy.last_timing
         policy_timing = {} if timing is None else {"infer_ms": timing.total_ms, "model_ms": timing.model_ms}
         server_timing = {"infer_ms": (time.perf_counter() - started) * 1e3, "queue_ms": (started - queued) * 1e3}
@@ -265,17 +278,19 @@ class PolicyServer:
 
     # --- one connection -----------------------------------------------------------------------------------------
 
-    async def _reply(self, message: bytes | str) -> dict[str, Any] | str:
+    async def _reply(self, message: bytes | str, history: StateHistory) -> dict[str, Any] | str:
         """The answer to one request: the reply map, or the text of the error frame saying what went wrong."""
         try:
             if isinstance(message, str):
                 raise RequestError("send observations as binary msgpack frames, not text frames")
             request = unpack(message)
             observation, seed = self.mapping.observation(request, self.view_shapes)
+            if self.mapping.starts_episode(request):
+                history.reset()
             assert self._executor is not None
             loop = asyncio.get_running_loop()
             actions, policy_timing, server_timing = await loop.run_in_executor(
-                self._executor, self._infer, observation, seed, time.perf_counter()
+                self._executor, self._infer, observation, seed, time.perf_counter(), history
             )
         except (WireError, RequestError) as err:
             return f"bad request: {err}"
@@ -292,6 +307,7 @@ class PolicyServer:
         peer = websocket.remote_address
         self.warnings.warning("connection", _client(peer), "connection from %s opened", peer, level=logging.INFO)
         prev_total_ms: float | None = None
+        history = StateHistory(_state_history(self.policy))  # this connection's own states (for a history head)
         bucket = TokenBucket(self.rate_limit, self.rate_burst) if self.rate_limit else None
         self._open_connections += 1
         try:
@@ -301,7 +317,7 @@ class PolicyServer:
                 if bucket is not None and (wait := bucket.delay()) > 0:
                     await asyncio.sleep(wait)  # over this connection's rate: served when the bucket allows
                 started = time.perf_counter()
-                reply = await self._reply(message)
+                reply = await self._reply(message, history)
                 if isinstance(reply, str):
                     self.warnings.warning("request", _client(peer), "request from %s refused: %s", peer, reply[:300])
                     await websocket.send(reply)
