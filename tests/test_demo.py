@@ -8,7 +8,7 @@ import os
 import pytest
 
 from enfold.bench.machine import CpuTimes
-from enfold.demo import BUDGETS, RUNS, STAGE_LOG, _train, resolve_budget, run_demo
+from enfold.demo import BUDGETS, RUNS, STAGE_LOG, _threads_back_after, _train, resolve_budget, run_demo
 from enfold.io import DirectoryLocked, lock_directory
 
 
@@ -31,9 +31,9 @@ def test_every_stage_ran_and_report_is_complete(demo):
     assert json.loads((output / "warmup" / "run_config.json").read_text())["train"]["dataset"].endswith("pool")
     assert "action" not in json.loads((output / "pool/meta/info.json").read_text())["features"]  # video alone
     assert all(not e["reused"] and e["seconds"] > 0 for e in stages.values())
-    # action-only trained and was evaluated in its own process beside the VAE and caches; not counted twice
+    # action-only trained and was evaluated in its own process beside the VAE, caches and Enfold; not counted twice
     lane = [name for name, e in stages.items() if e.get("alongside")]
-    assert lane == ["action-only"], stages
+    assert lane == ["action-only", "eval action-only"], stages
     assert "[action-only] done in" in (output / "lane.log").read_text()
     in_total = sum(e["seconds"] for n, e in stages.items() if n not in lane and n != "report")
     assert f"| **total** | **{in_total:.0f}** |" in report.read_text()
@@ -119,3 +119,32 @@ def test_stage_log_says_how_a_reused_stage_finished(tmp_path):
     assert stages["copied"] == {"reused": True}
     assert stage_seconds(stages["copied"]) == "not timed (another process)"  # the reports' cell, not "nan"
     assert stage_seconds(stages["timed"]).isdigit()
+
+
+class _FakeLane:
+    def __init__(self) -> None:
+        self.alive = True
+
+    def is_alive(self) -> bool:
+        return self.alive
+
+
+def test_enfold_takes_the_demo_threads_back_once_the_lane_has_ended():
+    import torch
+
+    assert _threads_back_after(None, threads=2) is None  # no lane: the thread count is never touched
+    before = torch.get_num_threads()
+    lane = _FakeLane()
+    hook = _threads_back_after(lane, threads=before + 1)
+    torch.set_num_threads(1)
+    try:
+        hook(0)
+        assert torch.get_num_threads() == 1  # the lane still trains on the other core
+        lane.alive = False
+        hook(1)
+        assert torch.get_num_threads() == before + 1
+        torch.set_num_threads(1)
+        hook(2)  # once only: a later change of the count is left alone
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

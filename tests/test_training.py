@@ -60,8 +60,9 @@ def test_resume_equals_an_uninterrupted_run(dataset, tmp_path):
     assert full.steps == 6 and full.control == tmp_path / "full" / "control"
     first = train(_config(dataset, tmp_path / "split", stop_after=3))
     assert first.steps == 3
-    resumed = train(_config(dataset, tmp_path / "split", resume=True))
-    assert resumed.steps == 6
+    before: list[int] = []
+    resumed = train(_config(dataset, tmp_path / "split", resume=True), before_step=before.append)
+    assert resumed.steps == 6 and before == [3, 4, 5]  # the hook runs before each step this invocation takes
     again = train(_config(dataset, tmp_path / "split", resume=True))  # a finished run resumes to nothing to do
     assert again.steps == 6 and again.last == {}
     a, b = _weights(tmp_path / "full", 6), _weights(tmp_path / "split", 6)

@@ -16,8 +16,9 @@ output, so that re-running the demo reuses every finished stage (and resumes an 
  10. report       report.md: stage times, success table, loss curves, imagination strip
 
 Stages 2 and 5 run where the budget asks for them (``pool_demos_per_task``, ``warmup_steps_generator``). Stage 7
-needs neither the VAE nor the caches: with ``DemoBudget.lane`` it runs in a spawned process of its own (one torch
-thread, messages in lane.log) while stages 3-4 run on the other core, and the report keeps its time out of the total.
+needs neither the VAE nor the caches: with ``DemoBudget.lane`` it trains and evaluates action-only in a spawned
+process of its own (one torch thread, messages in lane.log) while stages 3-6 run on the other core, and the report
+keeps its time out of the total; Enfold's training takes both cores once the lane has ended.
 
 The budget (``DemoBudget``) sets the number of demonstrations, training steps and evaluation episodes; ``default`` is
 sized for about 20 minutes on 2 CPU cores (measured: README), ``long`` for about 2 hours, ``smoke`` for tests.
@@ -69,7 +70,7 @@ class DemoBudget:
     replan_steps: int | None = None  # actions executed per chunk (None: the preset's)
     imagine_windows: int = 4
     workers: int = 2
-    lane: bool = True  # train action-only in a process of its own beside the VAE and cache stages
+    lane: bool = True  # train and evaluate action-only in a process of its own beside the VAE, cache and Enfold
 
     def scaled(self, factor: float) -> DemoBudget:
         """Training steps and evaluation episodes times `factor` (at least 1 each)."""
@@ -247,13 +248,16 @@ def _run_demo(output: Path, plan: DemoBudget, seed: int, progress: bool, say: Ca
     log.run("collect", data.is_dir, collect(data, plan.demos_per_task, 0), say)
     if plan.pool_demos_per_task:  # video alone: the teacher's warm-up reads no actions
         log.run("pool", pool.is_dir, collect(pool, plan.pool_demos_per_task, POOL_SEED_OFFSET, actions=False), say)
-    # The action-only policy needs neither the VAE nor the caches: with a lane it trains in a process of its own,
-    # one thread beside the one-thread VAE and cache stages (2 cores: ~1.6x the throughput of running them in turn
-    # on two threads). Its evaluation waits for the end, where it has both cores.
+    # The action-only policy needs neither the VAE nor the caches: with a lane it trains and is evaluated in a process
+    # of its own, one thread, beside the one-thread VAE, cache and Enfold stages (2 cores: one thread per core is
+    # the most work per second); Enfold's training takes the demo's thread count back once the lane has ended.
     lane = _start_lane(output, plan, seed, say) if plan.lane else None
     try:
+        import torch
+
         from .eval.rollout import torch_threads
 
+        widen = _threads_back_after(lane, threads=torch.get_num_threads())
         with torch_threads(1) if lane else contextlib.nullcontext():
             log.run("vae", vae.is_dir, lambda: _train_vae(data, vae, plan, seed, progress), say)
             for name, dataset in (("cache", data), ("pool cache", pool if plan.pool_demos_per_task else None)):
@@ -261,25 +265,25 @@ def _run_demo(output: Path, plan: DemoBudget, seed: int, progress: bool, say: Ca
                     cache = output / _cache_dir(dataset)
                     done = cache / "latents" / "manifest.json"
                     log.run(name, done.is_file, lambda d=dataset, c=cache: _cache(d, vae, c), say)
+            if plan.warmup_steps_generator:
+                warm = output / "warmup"
+                log.run(
+                    "warmup",
+                    lambda: _finished(warm, plan.warmup_steps_generator, control=False),
+                    lambda: _warmup(output, plan, seed, before_step=widen),
+                    say,
+                )
+            _train_stage(log, output, "enfold", plan, seed, say, before_step=widen)
         if lane:
             _join_lane(lane, output, log, say)
     finally:
         if lane and lane.is_alive():  # the demo stopped (an error, Ctrl-C): the lane stops with it, resumable
             lane.terminate()
             lane.join()
-    if plan.warmup_steps_generator:
-        warm = output / "warmup"
-        log.run(
-            "warmup",
-            lambda: _finished(warm, plan.warmup_steps_generator, control=False),
-            lambda: _warmup(output, plan, seed),
-            say,
-        )
-    for run in RUNS:
-        if not (lane and run == "action-only"):  # the lane's training is logged already
-            _train_stage(log, output, run, plan, seed, say)
-    for run in RUNS:
-        _evaluate_stage(log, output, run, plan, progress, say)
+    if not lane:  # no lane, or its stages were finished already (then this only logs them as reused)
+        _train_stage(log, output, "action-only", plan, seed, say)
+        _evaluate_stage(log, output, "action-only", plan, progress, say)
+    _evaluate_stage(log, output, "enfold", plan, progress, say)
     imagined = output / "imagination" / "imagination.json"
     log.run("imagine", imagined.is_file, lambda: _imagine(output, plan, seed), say)
     report = output / "report.md"
@@ -294,20 +298,27 @@ def _train_stage(log: _StageLog, output: Path, run: str, plan: DemoBudget, seed:
 
 
 def _evaluate_stage(
-    log: _StageLog, output: Path, run: str, plan: DemoBudget, progress: bool, say: Callable[[str], None]
+    log: _StageLog,
+    output: Path,
+    run: str,
+    plan: DemoBudget,
+    progress: bool,
+    say: Callable[[str], None],
+    workers: int | None = None,  # None: the budget's
 ) -> None:
     result = output / "eval" / run / "results.json"
-    work = lambda: _evaluate(output / run / "control", output / "eval" / run, plan, progress)  # noqa: E731
+    work = lambda: _evaluate(output / run / "control", output / "eval" / run, plan, progress, workers=workers)  # noqa: E731
     log.run(f"eval {run}", result.is_file, work, say)
 
 
 def _start_lane(output: Path, plan: DemoBudget, seed: int, say: Callable[[str], None]) -> Any:
-    """The action-only lane in a spawned process (None when its training is finished already)."""
-    if _finished(output / "action-only", plan.train_steps):
+    """The action-only lane in a spawned process (None when its training and evaluation are finished already)."""
+    evaluated = (output / "eval" / "action-only" / "results.json").is_file()
+    if evaluated and _finished(output / "action-only", plan.train_steps):
         return None
     import multiprocessing
 
-    say(f"[action-only lane] training the action-only policy alongside (log: {output / LANE_OUT})")
+    say(f"[action-only lane] training and evaluating the action-only policy alongside (log: {output / LANE_OUT})")
     process = multiprocessing.get_context("spawn").Process(
         target=_lane_main, args=(str(output), plan, seed), name="enfold-demo-action-only"
     )
@@ -327,6 +338,24 @@ def _lane_main(output: str, plan: DemoBudget, seed: int) -> None:
         sys.stdout = sys.stderr = stream
         log = _StageLog(out / LANE_LOG)
         _train_stage(log, out, "action-only", plan, seed, print, progress=False)
+        _evaluate_stage(log, out, "action-only", plan, False, print, workers=0)  # in this process, its one thread
+
+
+def _threads_back_after(lane: Any, threads: int) -> Callable[[int], None] | None:
+    """A training hook (`train(before_step=...)`): once the lane's process has ended, `threads` torch threads."""
+    if lane is None:
+        return None
+    widened = False
+
+    def before_step(step: int) -> None:
+        nonlocal widened
+        if not widened and not lane.is_alive():  # set in this (the training) thread: OpenMP's count is per thread
+            import torch
+
+            torch.set_num_threads(threads)
+            widened = True
+
+    return before_step
 
 
 def _join_lane(lane: Any, output: Path, log: _StageLog, say: Callable[[str], None]) -> None:
@@ -341,7 +370,7 @@ def _join_lane(lane: Any, output: Path, log: _StageLog, say: Callable[[str], Non
             "Run the demo again to resume from the finished stages"
         )
     for name, entry in json.loads((output / LANE_LOG).read_text()).items():
-        log.record(name, {**entry, "alongside": "vae, cache"})
+        log.record(name, {**entry, "alongside": "vae, cache, enfold"})
     log.record("wait for the lane", {"seconds": clock.seconds(), "reused": False, "cpu_steal": clock.steal()})
     say("[action-only lane] done")
 
@@ -420,7 +449,7 @@ def _train_config(
     )
 
 
-def _warmup(output: Path, plan: DemoBudget, seed: int) -> None:
+def _warmup(output: Path, plan: DemoBudget, seed: int, before_step: Callable[[int], None] | None = None) -> None:
     """The teacher's pretraining on the pool's video (the demonstrations' own video trains it in joint training)."""
     from .train.trainer import train
 
@@ -430,11 +459,19 @@ def _warmup(output: Path, plan: DemoBudget, seed: int) -> None:
     train(
         _train_config(
             output, output / "warmup", dataset, steps, plan, seed, stage="generator-warmup", latent_cache=str(latents)
-        )
+        ),
+        before_step=before_step,
     )
 
 
-def _train(run_dir: Path, variant: str, plan: DemoBudget, seed: int, progress: bool = True) -> None:
+def _train(
+    run_dir: Path,
+    variant: str,
+    plan: DemoBudget,
+    seed: int,
+    progress: bool = True,
+    before_step: Callable[[int], None] | None = None,  # a hook before each step (the demo's thread count)
+) -> None:
     from .io import lock_directory
     from .train.checkpoint import list_checkpoints
     from .train.trainer import train
@@ -458,11 +495,14 @@ def _train(run_dir: Path, variant: str, plan: DemoBudget, seed: int, progress: b
                 latent_cache=str(output / "cache" / "latents") if generator else None,
                 init_from=init_from,
                 progress=progress,
-            )
+            ),
+            before_step=before_step,
         )
 
 
-def _evaluate(control: Path, results: Path, plan: DemoBudget, progress: bool, videos: int = 1) -> None:
+def _evaluate(
+    control: Path, results: Path, plan: DemoBudget, progress: bool, videos: int = 1, workers: int | None = None
+) -> None:
     from .eval.closed_loop import evaluate
 
     evaluate(  # the default evaluation seeds: the same initial states for every policy
@@ -472,7 +512,7 @@ def _evaluate(control: Path, results: Path, plan: DemoBudget, progress: bool, vi
         episodes_per_task=plan.episodes_per_task,
         replan=plan.replan_steps,
         max_episode_steps=plan.max_episode_steps,
-        workers=plan.workers,
+        workers=plan.workers if workers is None else workers,
         output=results,
         videos=videos,
         progress=progress,

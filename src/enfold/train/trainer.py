@@ -15,7 +15,7 @@ import json
 import math
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -224,8 +224,11 @@ class _Run:
         return self.cfg.distributed == "fsdp"
 
 
-def train(cfg: TrainConfig) -> TrainResult:
-    """Train until the step budget (or `stop_after` more steps), checkpointing; export the control weights."""
+def train(cfg: TrainConfig, before_step: Callable[[int], None] | None = None) -> TrainResult:
+    """Train until the step budget (or `stop_after` more steps), checkpointing; export the control weights.
+
+    `before_step(step)` runs in the training thread before each step (the demo raises the torch thread count there
+    once the run beside it has ended)."""
     run = _prepare(cfg)
     state = run.state
     logger = MetricsLogger(run.run_dir, cfg.wandb_project, dataclasses.asdict(cfg), state.step) if run.main else None
@@ -238,6 +241,8 @@ def train(cfg: TrainConfig) -> TrainResult:
     stop_at = min(run.total_steps, state.step + cfg.stop_after) if cfg.stop_after else run.total_steps
     try:
         while state.step < stop_at:
+            if before_step is not None:
+                before_step(state.step)
             last = train_step(run, stream)
             window.append(last)
             first = first or last
