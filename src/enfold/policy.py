@@ -158,7 +158,8 @@ class ControlPolicy:
         device = self.model.device
         model_started = time.perf_counter()
         views_t = {k: torch.from_numpy(v).to(device) for k, v in views.items()}
-        state_t = torch.from_numpy((history or self.history).extend(self.processor.normalize_state(state)))
+        session = self.history if history is None else history
+        state_t = torch.from_numpy(session.extend(self.processor.normalize_state(state)))
         noise = self.model.action_head.initial_noise(state_t.shape[0], self.generator, self.noise_scale)
         observation_t = {"views": views_t, "state": state_t}
         chunk = self.model.act(observation_t, instruction, noise=noise, generator=self.generator)
