@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import os
 import statistics
 
 import numpy as np
 
-from enfold.envs.metaworld import MT10_TASKS, MetaWorldConfig, MetaWorldEnv
+from enfold.envs.metaworld import GL_BACKEND, MT10_TASKS, MetaWorldConfig, MetaWorldEnv
 
 
 def first_frames(task: str, config: MetaWorldConfig, seeds: int) -> dict[str, list[np.ndarray]]:
@@ -50,7 +49,7 @@ def main() -> None:
     if args.seeds < 2:
         parser.error("--seeds must be at least 2 (pixels are counted between pairs of initial states)")
 
-    print(f"MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!s}; {args.seeds} seeds per task; threshold {args.threshold}")
+    print(f"MUJOCO_GL={GL_BACKEND}; {args.seeds} seeds per task; threshold {args.threshold}")
     print("| task | size | scene fovy | render scale | scene pixels (share) | gripper pixels (share) |")
     print("|---|---:|---:|---:|---:|---:|")
     for task, size, fovy, scale in itertools.product(args.tasks, args.sizes, args.fovy, args.scales):
