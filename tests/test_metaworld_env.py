@@ -170,6 +170,39 @@ def test_expert_rollout_on_reach_succeeds():
             rollout_expert("push-v3", seed=0, env=env)
 
 
+def test_noisy_rollout_labels_each_state_with_the_experts_action(monkeypatch):
+    config = MetaWorldConfig(views=("scene",), image_size=(16, 16))
+    with MetaWorldEnv("reach-v3", config) as env:
+        clean = rollout_expert("reach-v3", seed=3, env=env)
+        seen, executed = [env.reset(3)["raw"]], []
+        step = env.step
+
+        def spy(action, render=True):
+            executed.append(np.asarray(action, dtype=np.float32))
+            result = step(action, render)
+            seen.append(result[0]["raw"])
+            return result
+
+        monkeypatch.setattr(env, "step", spy)
+        noisy = rollout_expert("reach-v3", seed=3, env=env, action_noise=0.3)
+        monkeypatch.undo()
+        again = rollout_expert("reach-v3", seed=3, env=env, action_noise=0.3)
+        np.testing.assert_array_equal(noisy.state, again.state)  # the noise is drawn from the seed
+        np.testing.assert_array_equal(noisy.state[0], clean.state[0])  # the same initial state
+        steps = min(len(clean), len(noisy))
+        assert np.abs(noisy.state[1:steps, :3] - clean.state[1:steps, :3]).max() > 1e-3  # the noise moved the hand
+        # Each label is the expert's action for the state it was recorded at; the executed action is not the label
+        # (the hand's three components), and the gripper's is.
+        assert len(executed) == len(noisy)
+        for label, raw, applied in zip(noisy.action, seen, executed, strict=False):
+            np.testing.assert_allclose(label, expert_action("reach-v3", raw), atol=1e-6)
+            assert applied[3] == label[3]
+        moved = [np.abs(a[:3] - lab[:3]).max() > 1e-3 for a, lab in zip(executed, noisy.action, strict=True)]
+        assert np.mean(moved) > 0.9
+        with pytest.raises(ValueError, match="action_noise"):
+            rollout_expert("reach-v3", seed=3, env=env, action_noise=-0.1)
+
+
 def test_headless_gl_respects_an_existing_choice(monkeypatch):
     monkeypatch.setenv("MUJOCO_GL", "OSMesa ")
     assert rendering.configure_headless_gl() == "osmesa"

@@ -138,7 +138,7 @@ def _collect(args: argparse.Namespace) -> int:
             workers=args.workers,
             vcodec=args.vcodec,
             actions=not args.no_actions,
-            **_given(args, "crf", "pix_fmt", "render_scale"),
+            **_given(args, "crf", "pix_fmt", "render_scale", "action_noise"),
             **({} if args.scene_fovy is None else {"scene_fovy": args.scene_fovy or None}),
         )
     print(
@@ -344,6 +344,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--scene-fovy", type=float, help="scene camera's vertical field of view (default 40 degrees; 0: MetaWorld's 60)"
     )
     collect.add_argument("--render-scale", type=int, help="render k times larger and box-filter down (default 1)")
+    collect.add_argument(
+        "--action-noise",
+        type=float,
+        help="std of the noise added to the executed hand motion, the expert's action recorded (DART; default 0)",
+    )
     collect.add_argument(
         "--no-actions", action="store_true", help="write video without the action feature (a pool for --video-dataset)"
     )

@@ -7,6 +7,7 @@ next seed. Seeds are recorded in meta/enfold_collection.json; evaluation draws f
 
 from __future__ import annotations
 
+import math
 import multiprocessing
 import time
 from collections.abc import Sequence
@@ -16,7 +17,7 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from ..data.lerobot import LeRobotWriter
-from .metaworld import ALL_TASKS, DEFAULT_SCENE_FOVY, MT10_TASKS, MetaWorldConfig
+from .metaworld import ALL_TASKS, DEFAULT_SCENE_FOVY, MT10_TASKS, NOISE_HOLD_STEPS, MetaWorldConfig
 
 COLLECTION_SEEDS = range(0, 1_000_000)  # evaluation seeds start at 1_000_000: never an initial state seen in training
 SEEDS_PER_TASK = 10_000  # task i (of ALL_TASKS, MT10 first) draws its seeds from [i * SEEDS_PER_TASK, (i + 1) * ...)
@@ -35,17 +36,17 @@ class CollectionReport:
     dropped: list[dict] = field(default_factory=list)
 
 
-def _worker_rollout(job: tuple[str, int, MetaWorldConfig]):
+def _worker_rollout(job: tuple[str, int, MetaWorldConfig, float]):
     """Runs in a worker process: one expert episode (the env of the last task is kept for the next job)."""
     from .metaworld import MetaWorldEnv, rollout_expert
 
-    task, seed, config = job
+    task, seed, config, action_noise = job
     cached = getattr(_worker_rollout, "env", None)
     if cached is None or cached.task != task or cached.config != config:
         if cached is not None:
             cached.close()
         cached = _worker_rollout.env = MetaWorldEnv(task, config)
-    return rollout_expert(task, seed, config, env=cached), cached.fps
+    return rollout_expert(task, seed, config, env=cached, action_noise=action_noise), cached.fps
 
 
 def collect_metaworld(
@@ -63,12 +64,15 @@ def collect_metaworld(
     scene_fovy: float | None = DEFAULT_SCENE_FOVY,
     render_scale: int = 1,
     actions: bool = True,
+    action_noise: float = 0.0,
 ) -> CollectionReport:
     """``crf``/``pix_fmt`` default to lossless H.264: evaluation feeds the policy raw renders, so training frames
     that keep the 1-3 pixel targets are the same images (LeRobot's crf 30 4:2:0 loses them at 64x64); the files stay
     small (~0.1 MB per demonstration). ``scene_fovy`` and ``render_scale`` go to `MetaWorldConfig` and are recorded
     in meta/enfold_collection.json, from which training copies them to the control export for evaluation.
-    ``actions=False`` leaves the action feature out: a pool of action-free video (`enfold train --video-dataset`)."""
+    ``actions=False`` leaves the action feature out: a pool of action-free video (`enfold train --video-dataset`).
+    ``action_noise`` > 0 perturbs the executed hand motion while recording the expert's action (`rollout_expert`);
+    a noisy demonstration that fails is dropped and replaced like any other."""
     tasks = list(tasks or MT10_TASKS)
     unknown = [t for t in tasks if t not in ALL_TASKS]
     if unknown:
@@ -78,6 +82,8 @@ def collect_metaworld(
         )
     if demos_per_task < 1:
         raise ValueError("demos_per_task must be at least 1")
+    if not (action_noise >= 0.0 and math.isfinite(action_noise)):
+        raise ValueError(f"action_noise must be a finite standard deviation >= 0, got {action_noise}")
     if not 0 <= seed < SEEDS_PER_TASK - MAX_ATTEMPTS_FACTOR * demos_per_task:
         raise ValueError(f"seed must leave room in [0, {SEEDS_PER_TASK}) for the task's attempts")
     height, width = image_size
@@ -106,7 +112,9 @@ def collect_metaworld(
             tqdm(total=demos_per_task * len(tasks), desc="collect MetaWorld", unit="demo") as bar,
         ):
             for task in tasks:
-                kept, attempts = _collect_task(pool, bar, task, demos_per_task, seed, env_config, report)
+                kept, attempts = _collect_task(
+                    pool, bar, task, demos_per_task, seed, (env_config, action_noise), report
+                )
                 if kept and writer is None:
                     writer = LeRobotWriter(
                         output,
@@ -150,6 +158,7 @@ def collect_metaworld(
         "env_config": asdict(env_config),  # what evaluation must render to show the policy the same images
         "video": {"vcodec": vcodec, "crf": crf, "pix_fmt": pix_fmt},
         "actions": actions,
+        "action_noise": {"std": action_noise, "hold_steps": NOISE_HOLD_STEPS},
         "episodes": episodes_meta,
         **asdict(report),
     }
@@ -163,7 +172,7 @@ def _collect_task(
     task: str,
     demos: int,
     seed: int,
-    env_config: MetaWorldConfig,
+    rollout: tuple[MetaWorldConfig, float],
     report: CollectionReport,
 ) -> tuple[list, int]:
     """`demos` successful episodes of one task, sorted by seed; failures are counted and replaced."""
@@ -171,7 +180,7 @@ def _collect_task(
     kept, attempts = [], 0
     while len(kept) < demos and attempts < MAX_ATTEMPTS_FACTOR * demos:
         wanted = demos - len(kept)
-        jobs = [(task, next_seed + i, env_config) for i in range(wanted)]
+        jobs = [(task, next_seed + i, *rollout) for i in range(wanted)]
         next_seed, attempts = next_seed + wanted, attempts + wanted
         for episode, fps in pool.imap(_worker_rollout, jobs):
             if episode.success:

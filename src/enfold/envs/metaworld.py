@@ -24,6 +24,7 @@ except HeadlessGLError as error:
 import atexit
 import dataclasses
 import functools
+import math
 import types
 import warnings
 import weakref
@@ -110,6 +111,10 @@ MOVABLE_OBJECT_TASKS = frozenset({"push-v3", "pick-place-v3"})
 # Steps recorded after the first success, so that a demonstration's last frames show the goal achieved and held.
 POST_SUCCESS_STEPS = 10
 
+# Demonstrations with action noise (DART): the noise added to the executed hand motion is redrawn every this many steps,
+# so that it moves the hand off the expert's path by more than one step's jitter before the expert corrects it.
+NOISE_HOLD_STEPS = 4
+
 # MetaWorld's corner cameras are declared with their image "up" axis pointing below the horizon, so they render upside
 # down. Rotating by 180 degrees (flipping both axes) gives the upright, unmirrored picture; a vertical flip alone would
 # mirror the scene left-right.
@@ -180,7 +185,7 @@ class Episode:
     seed: int
     views: dict[str, np.ndarray]  # view name -> uint8 (T, H, W, 3)
     state: np.ndarray  # float32 (T, STATE_DIM)
-    action: np.ndarray  # float32 (T, ACTION_DIM), in [-1, 1]
+    action: np.ndarray  # float32 (T, ACTION_DIM), in [-1, 1]: the expert's action (with action noise: not the executed)
     reward: np.ndarray  # float32 (T,), MetaWorld's reward for each action
     step_success: np.ndarray  # bool (T,), MetaWorld's success flag after each action
     success: bool  # the task was achieved at some step
@@ -348,31 +353,45 @@ def rollout_expert(
     progress: Callable[[int], object] | None = None,
     *,
     env: MetaWorldEnv | None = None,
+    action_noise: float = 0.0,
 ) -> Episode:
     """Record the scripted expert on ``task`` from the initial state of ``seed``.
 
     The episode ends POST_SUCCESS_STEPS steps after the first success, or at ``config.max_episode_steps``.
+    ``action_noise`` > 0 executes the expert's hand motion plus Gaussian noise of that standard deviation (redrawn every
+    NOISE_HOLD_STEPS steps, drawn from ``seed``) while recording the expert's own action as the label (DART, Laskey et
+    al. 2017): the demonstrations then show how the expert corrects states a little off its path, which a policy
+    reaches as soon as it errs.
     ``progress`` is called with 1 after every step (so ``tqdm.update`` fits). Pass ``env`` (built for the same task and
     config) to reuse its simulator and renderer across demonstrations; otherwise one is built and closed here.
     """
+    if not (action_noise >= 0.0 and math.isfinite(action_noise)):
+        raise ValueError(f"action_noise must be a finite standard deviation >= 0, got {action_noise}")
     if env is None:
         with MetaWorldEnv(task, config) as own_env:
-            return _record(own_env, seed, progress)
+            return _record(own_env, seed, progress, action_noise)
     if env.task != task or (config is not None and env.config != config):
         raise ValueError(f"env was built for {env.task!r} with {env.config}, not {task!r} with {config}")
-    return _record(env, seed, progress)
+    return _record(env, seed, progress, action_noise)
 
 
-def _record(env: MetaWorldEnv, seed: int, progress: Callable[[int], object] | None) -> Episode:
+def _record(
+    env: MetaWorldEnv, seed: int, progress: Callable[[int], object] | None, action_noise: float = 0.0
+) -> Episode:
     obs = env.reset(seed)
+    noise_rng = np.random.default_rng(seed)  # the noise is a function of the seed, like the initial state
+    noise = np.zeros(ACTION_DIM, dtype=np.float32)
     frames: list[Observation] = []
     actions, rewards, successes = [], [], []
     first_success: int | None = None
     truncated = False
     while not truncated and (first_success is None or len(actions) < first_success + 1 + POST_SUCCESS_STEPS):
         action = expert_action(env.task, obs["raw"])
+        if action_noise > 0.0 and len(actions) % NOISE_HOLD_STEPS == 0:
+            noise[:3] = noise_rng.normal(0.0, action_noise, 3)  # the hand only; the gripper as the expert has it
         frames.append(obs)
-        obs, reward, _, truncated, info = env.step(action)
+        executed = np.clip(action + noise, -1.0, 1.0) if action_noise > 0.0 else action
+        obs, reward, _, truncated, info = env.step(executed)
         if info["success"] and first_success is None:
             first_success = len(actions)
         actions.append(action)
