@@ -30,6 +30,11 @@ def test_every_stage_ran_and_report_is_complete(demo):
     assert run_config["train"]["init_from"].endswith("warmup/checkpoints/step-000002")
     assert json.loads((output / "warmup" / "run_config.json").read_text())["train"]["dataset"].endswith("pool")
     assert "action" not in json.loads((output / "pool/meta/info.json").read_text())["features"]  # video alone
+    noise = {
+        d: json.loads((output / d / "meta/enfold_collection.json").read_text())["action_noise"]["std"]
+        for d in ("data", "pool")
+    }
+    assert noise == {"data": BUDGETS["smoke"].action_noise, "pool": 0.0} and noise["data"] > 0  # labels only where read
     assert all(not e["reused"] and e["seconds"] > 0 for e in stages.values())
     # action-only trained and was evaluated in its own process beside the VAE, caches and Enfold; not counted twice
     lane = [name for name, e in stages.items() if e.get("alongside")]

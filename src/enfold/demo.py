@@ -53,6 +53,7 @@ class DemoBudget:
     name: str
     tasks: tuple[str, ...] | None = None  # None: all ten MT10 tasks
     demos_per_task: int = 10
+    action_noise: float = 0.0  # the demonstrations' executed hand motion + this noise, the expert's action the label
     pool_demos_per_task: int = 0  # expert videos of other seeds for the teacher (their actions are never read)
     vae_image_steps: int = 300
     vae_clip_steps: int = 0
@@ -88,7 +89,8 @@ BUDGETS: dict[str, DemoBudget] = {
         name="smoke",
         tasks=("reach-v3", "button-press-topdown-v3"),
         demos_per_task=2,
-        pool_demos_per_task=1,  # the teacher's pool and warm-up run too, so that the chain is tested
+        action_noise=0.2,  # noisy demonstrations, the teacher's pool and warm-up run too, so that the chain is tested
+        pool_demos_per_task=1,
         warmup_steps_generator=2,
         vae_image_steps=4,
         vae_batch_size=4,
@@ -242,7 +244,13 @@ def _run_demo(output: Path, plan: DemoBudget, seed: int, progress: bool, say: Ca
 
     def collect(directory: Path, demos: int, offset: int, actions: bool = True) -> Callable[[], Any]:
         return lambda: collect_metaworld(
-            directory, demos_per_task=demos, tasks=plan.tasks, seed=seed + offset, workers=plan.workers, actions=actions
+            directory,
+            demos_per_task=demos,
+            tasks=plan.tasks,
+            seed=seed + offset,
+            workers=plan.workers,
+            actions=actions,
+            action_noise=plan.action_noise if actions else 0.0,  # the pool's video needs no labels to correct
         )  # at MetaWorld's own step limit: the experts need up to 250 steps
 
     log.run("collect", data.is_dir, collect(data, plan.demos_per_task, 0), say)

@@ -178,7 +178,13 @@ def _run_study(output: Path, plan: StudyPlan, progress: bool, say: Callable[[str
 
     def collect(directory: Path, demos: int, offset: int, actions: bool = True) -> Callable[[], Any]:
         return lambda: collect_metaworld(
-            directory, demos_per_task=demos, tasks=budget.tasks, seed=offset, workers=budget.workers, actions=actions
+            directory,
+            demos_per_task=demos,
+            tasks=budget.tasks,
+            seed=offset,
+            workers=budget.workers,
+            actions=actions,
+            action_noise=budget.action_noise if actions else 0.0,
         )
 
     data, vae = output / "data", output / "vae"
