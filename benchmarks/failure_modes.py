@@ -4,9 +4,12 @@ the goal the episode ended (a measurement, not a test).
 Rolls a control export out on the tasks whose object and goal MetaWorld randomises, on the evaluation seeds
 (1,000,000 + index, as `enfold eval` uses them), and reads the simulator's own positions at every step: the hand,
 the task's object (the 39-D observation's first object) and the goal. Per task it prints the success rate and, over
-the failed episodes, the share whose hand came within --near metres of the object, the share whose object moved
-more than --moved metres from where it started, and the median distance left to the goal at the end (the hand's for
-reach, the object's otherwise).
+the failed episodes, the median closest approach of the hand to the object, the share whose object moved more than
+--moved metres from where it started, and the median distance left to the goal at the end (the hand's for reach,
+the object's otherwise). A first row per task gives the scripted expert's figures on the same seeds, over all its
+episodes: the hand's reference point stops 2.5-4 cm from the object's when the expert grasps it, and
+peg-insert-side's observed object position is the peg's centre, not the head that success measures, so its
+distance to the goal stays near 20 cm even where the expert succeeds.
 
     .venv/bin/python benchmarks/failure_modes.py --checkpoint runs/demo/enfold/control
     .venv/bin/python benchmarks/failure_modes.py --checkpoint A/control B/control --tasks push-v3 --episodes 20
@@ -21,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from enfold.envs.collect import COLLECTION_SEEDS
-from enfold.envs.metaworld import GL_BACKEND, MetaWorldConfig, MetaWorldEnv
+from enfold.envs.metaworld import GL_BACKEND, MetaWorldConfig, MetaWorldEnv, expert_action
 from enfold.eval.rollout import load_policy, run_episode
 from enfold.policy import read_env_config
 
@@ -65,22 +68,51 @@ def episode_geometry(task: str, raw: np.ndarray) -> dict[str, float]:
     }
 
 
+def expert_episode(env: MetaWorldEnv, seed: int) -> tuple[bool, dict[str, float]]:
+    """The scripted expert from ``seed`` until success or the step limit: (success, its geometry)."""
+    observation, raw, success, truncated = env.reset(seed), [], False, False
+    raw.append(observation["raw"])
+    while not (success or truncated):
+        observation, _, _, truncated, info = env.step(expert_action(env.task, observation["raw"]), render=False)
+        raw.append(observation["raw"])
+        success = info["success"]
+    return success, episode_geometry(env.task, np.stack(raw))
+
+
+def row(name: str, task: str, outcomes: list[tuple[bool, dict]], described: list[dict], moved: float) -> str:
+    """One table row: the success rate over ``outcomes``, the geometry medians over ``described``."""
+    cells = [f"{100 * np.mean([success for success, _ in outcomes]):.0f}%"]
+    if not described:
+        return f"| {name} | {task} | {cells[0]} | - | - | - |"
+    has_object = task not in GOAL_IS_THE_HANDS
+    cells += [
+        f"{100 * statistics.median(g['near'] for g in described):.1f} cm" if has_object else "n/a",
+        f"{100 * np.mean([g['moved'] > moved for g in described]):.0f}%" if has_object else "n/a",
+        f"{100 * statistics.median(g['left'] for g in described):.1f} cm",
+    ]
+    return f"| {name} | {task} | " + " | ".join(cells) + " |"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", nargs="+", required=True, help="RUN_DIR/control exports")
     parser.add_argument("--tasks", nargs="+", default=["reach-v3", "push-v3", "pick-place-v3", "peg-insert-side-v3"])
     parser.add_argument("--episodes", type=int, default=10, help="per task, seeds 1,000,000 + index")
     parser.add_argument("--max-steps", type=int, default=300)
-    parser.add_argument("--near", type=float, default=0.03, help="metres: the hand reached the object")
     parser.add_argument("--moved", type=float, default=0.02, help="metres: the object was moved")
     args = parser.parse_args()
 
     print(f"MUJOCO_GL={GL_BACKEND}; {args.episodes} episodes per task from seed {COLLECTION_SEEDS.stop}")
     print(
-        f"| export | task | success | failures: hand within {args.near * 100:g} cm of the object "
-        f"| failures: object moved > {args.moved * 100:g} cm | failures: median distance to the goal at the end |"
+        "| policy | task | success | closest hand-object approach (median over failures; expert: all) "
+        f"| failures: object moved > {args.moved * 100:g} cm | failures: distance to the goal at the end (median) |"
     )
     print("|---|---|---:|---:|---:|---:|")
+    seeds = [COLLECTION_SEEDS.stop + index for index in range(args.episodes)]
+    for task in args.tasks:  # the scripted expert's figures over all its episodes, for scale
+        with MetaWorldEnv(task, MetaWorldConfig(views=("scene",), max_episode_steps=args.max_steps)) as env:
+            outcomes = [expert_episode(env, seed) for seed in seeds]
+        print(row("scripted expert", task, outcomes, [geometry for _, geometry in outcomes], args.moved))
     for checkpoint in args.checkpoint:
         policy = load_policy(checkpoint)
         replan = policy.config.temporal.replan_steps  # as `enfold eval` executes it by default
@@ -90,27 +122,13 @@ def main() -> None:
         config = MetaWorldConfig.from_dict({**recorded["config"], "max_episode_steps": args.max_steps})
         name = Path(checkpoint).resolve().parent.name
         for task in args.tasks:
+            outcomes = []
             with MetaWorldEnv(task, config) as env:
                 recording = RecordingEnv(env)
-                failures, successes = [], 0
-                for index in range(args.episodes):
-                    seed = COLLECTION_SEEDS.stop + index
+                for index, seed in enumerate(seeds):
                     record = run_episode(policy, recording, seed, replan, args.max_steps, index=index)
-                    if record.success:
-                        successes += 1
-                    else:
-                        failures.append(episode_geometry(task, np.stack(recording.raw)))
-            cells = [f"{100 * successes / args.episodes:.0f}%"]
-            if failures:
-                has_object = task not in GOAL_IS_THE_HANDS
-                cells += [
-                    f"{100 * np.mean([f['near'] < args.near for f in failures]):.0f}%" if has_object else "n/a",
-                    f"{100 * np.mean([f['moved'] > args.moved for f in failures]):.0f}%" if has_object else "n/a",
-                    f"{100 * statistics.median(f['left'] for f in failures):.1f} cm",
-                ]
-            else:
-                cells += ["-", "-", "-"]
-            print(f"| {name} | {task} | " + " | ".join(cells) + " |", flush=True)
+                    outcomes.append((record.success, episode_geometry(task, np.stack(recording.raw))))
+            print(row(name, task, outcomes, [g for success, g in outcomes if not success], args.moved))
 
 
 if __name__ == "__main__":
