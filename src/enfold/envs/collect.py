@@ -7,7 +7,6 @@ next seed. Seeds are recorded in meta/enfold_collection.json; evaluation draws f
 
 from __future__ import annotations
 
-import math
 import multiprocessing
 import time
 from collections.abc import Sequence
@@ -17,7 +16,14 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from ..data.lerobot import LeRobotWriter
-from .metaworld import ALL_TASKS, DEFAULT_SCENE_FOVY, MT10_TASKS, NOISE_HOLD_STEPS, MetaWorldConfig
+from .metaworld import (
+    ALL_TASKS,
+    DEFAULT_SCENE_FOVY,
+    MT10_TASKS,
+    NOISE_HOLD_STEPS,
+    MetaWorldConfig,
+    check_action_noise,
+)
 
 COLLECTION_SEEDS = range(0, 1_000_000)  # evaluation seeds start at 1_000_000: never an initial state seen in training
 SEEDS_PER_TASK = 10_000  # task i (of ALL_TASKS, MT10 first) draws its seeds from [i * SEEDS_PER_TASK, (i + 1) * ...)
@@ -82,8 +88,7 @@ def collect_metaworld(
         )
     if demos_per_task < 1:
         raise ValueError("demos_per_task must be at least 1")
-    if not (action_noise >= 0.0 and math.isfinite(action_noise)):
-        raise ValueError(f"action_noise must be a finite standard deviation >= 0, got {action_noise}")
+    check_action_noise(action_noise)  # before any worker starts
     if not 0 <= seed < SEEDS_PER_TASK - MAX_ATTEMPTS_FACTOR * demos_per_task:
         raise ValueError(f"seed must leave room in [0, {SEEDS_PER_TASK}) for the task's attempts")
     height, width = image_size

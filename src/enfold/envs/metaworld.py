@@ -346,6 +346,12 @@ def expert_action(task: str, raw_obs: np.ndarray) -> np.ndarray:
     return np.clip(action, -1.0, 1.0).astype(np.float32)
 
 
+def check_action_noise(action_noise: float) -> None:
+    """Refuse an action-noise standard deviation that is negative or not finite."""
+    if not (action_noise >= 0.0 and math.isfinite(action_noise)):
+        raise ValueError(f"action_noise must be a finite standard deviation >= 0, got {action_noise}")
+
+
 def rollout_expert(
     task: str,
     seed: int,
@@ -365,8 +371,7 @@ def rollout_expert(
     ``progress`` is called with 1 after every step (so ``tqdm.update`` fits). Pass ``env`` (built for the same task and
     config) to reuse its simulator and renderer across demonstrations; otherwise one is built and closed here.
     """
-    if not (action_noise >= 0.0 and math.isfinite(action_noise)):
-        raise ValueError(f"action_noise must be a finite standard deviation >= 0, got {action_noise}")
+    check_action_noise(action_noise)
     if env is None:
         with MetaWorldEnv(task, config) as own_env:
             return _record(own_env, seed, progress, action_noise)
