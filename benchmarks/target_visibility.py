@@ -8,6 +8,7 @@ the image.
 
     .venv/bin/python benchmarks/target_visibility.py                       # 64x64 at 40 and 60 degrees, scale 1 and 2
     .venv/bin/python benchmarks/target_visibility.py --sizes 64 96 --fovy 40 --seeds 12
+    .venv/bin/python benchmarks/target_visibility.py --fovy 40 32 --scales 1 --lookat 0 0.7 0.1   # camera re-aimed
 """
 
 from __future__ import annotations
@@ -43,17 +44,22 @@ def main() -> None:
     parser.add_argument("--sizes", nargs="+", type=int, default=[64], help="square image sizes")
     parser.add_argument("--fovy", nargs="+", type=float, default=[40.0, 60.0], help="scene camera fields of view")
     parser.add_argument("--scales", nargs="+", type=int, default=[1, 2], help="render_scale values")
+    parser.add_argument(
+        "--lookat", nargs=3, type=float, metavar=("X", "Y", "Z"), help="aim the scene camera here (default: corner4's)"
+    )
     parser.add_argument("--seeds", type=int, default=8, help="initial states per task (pairs: seeds*(seeds-1)/2)")
     parser.add_argument("--threshold", type=int, default=30, help="a pixel differs above this (0-255)")
     args = parser.parse_args()
     if args.seeds < 2:
         parser.error("--seeds must be at least 2 (pixels are counted between pairs of initial states)")
 
-    print(f"MUJOCO_GL={GL_BACKEND}; {args.seeds} seeds per task; threshold {args.threshold}")
+    lookat = None if args.lookat is None else tuple(args.lookat)
+    aim = "corner4's orientation" if lookat is None else f"scene camera aimed at {lookat}"
+    print(f"MUJOCO_GL={GL_BACKEND}; {args.seeds} seeds per task; threshold {args.threshold}; {aim}")
     print("| task | size | scene fovy | render scale | scene pixels (share) | gripper pixels (share) |")
     print("|---|---:|---:|---:|---:|---:|")
     for task, size, fovy, scale in itertools.product(args.tasks, args.sizes, args.fovy, args.scales):
-        config = MetaWorldConfig(image_size=(size, size), scene_fovy=fovy, render_scale=scale)
+        config = MetaWorldConfig(image_size=(size, size), scene_fovy=fovy, scene_lookat=lookat, render_scale=scale)
         frames = first_frames(task, config, args.seeds)
         cells = []
         for view in ("scene", "gripper"):

@@ -57,6 +57,7 @@ def test_collect_writes_a_lerobot_dataset_of_expert_demos(tmp_path, capsys):
     assert sidecar["demos_kept"] == 4
     # the benchmark's camera and lossless video by default, recorded for evaluation and in LeRobot's info.json
     assert sidecar["env_config"]["scene_fovy"] == 40.0 and sidecar["env_config"]["render_scale"] == 1
+    assert sidecar["env_config"]["scene_lookat"] is None  # corner4 as MetaWorld aims it
     assert sidecar["video"] == {"vcodec": "h264", "crf": 0, "pix_fmt": "yuv444p"}
     assert sidecar["action_noise"] == {"std": 0.0, "hold_steps": 4}  # the expert's own actions executed
     assert ds.features["observation.images.scene"]["info"]["video.pix_fmt"] == "yuv444p"

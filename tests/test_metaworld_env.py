@@ -121,6 +121,26 @@ def test_scene_view_is_upright_and_unmirrored(push_env):
     assert _upright_pixel(push_env, "scene", goal + np.array([0, 0, 0.2]))[0] < row - 5
 
 
+def test_scene_camera_aimed_at_a_point_sees_it_centred_and_upright():
+    aimed = MetaWorldConfig(image_size=SIZE, scene_fovy=32.0, scene_lookat=(0.0, 0.7, 0.1))
+    with MetaWorldEnv("push-v3", aimed) as env:
+        obs = env.reset(seed=0)
+        assert env.model.cam_pos[env._camera_ids["scene"]] == pytest.approx([0.75, 0.075, 0.7])  # where it stood
+        row, col = _upright_pixel(env, "scene", np.array([0.0, 0.7, 0.1]))
+        assert (row, col) == (pytest.approx(SIZE[0] / 2), pytest.approx(SIZE[1] / 2))
+        goal_row, goal_col = _upright_pixel(env, "scene", obs["raw"][-3:])
+        assert _is_green(obs["views"]["scene"], goal_row, goal_col), "the goal is not where the aimed camera sees it"
+        assert not _is_green(obs["views"]["scene"], SIZE[0] - goal_row, SIZE[1] - goal_col)  # not turned by 180
+        assert _upright_pixel(env, "scene", obs["raw"][-3:] + np.array([0, 0, 0.2]))[0] < goal_row - 5  # up is up
+    assert MetaWorldConfig.from_dict({"scene_lookat": [0.0, 0.7, 0.1]}).scene_lookat == (0.0, 0.7, 0.1)
+    with pytest.raises(ValueError, match="scene_lookat must be a world point"):
+        MetaWorldConfig(scene_lookat=(0.0, 0.7))
+    with pytest.raises(ValueError, match="moves with a body"):
+        MetaWorldEnv("push-v3", MetaWorldConfig(scene_camera="gripperPOV", scene_lookat=(0.0, 0.7, 0.1)))
+    with pytest.raises(ValueError, match="straight above or below"):
+        MetaWorldEnv("push-v3", MetaWorldConfig(scene_lookat=(0.75, 0.075, 0.0)))
+
+
 def test_step_returns_the_documented_values():
     with MetaWorldEnv("reach-v3", MetaWorldConfig(max_episode_steps=3)) as env:
         with pytest.raises(RuntimeError, match="reset"):

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from diffusers.models.transformers import transformer_cosmos
 
 from conftest import CallCounter
-from enfold.models.action_head import ActionHead
+from enfold.models.action_head import ActionHead, grid_sincos
 from enfold.models.config import ActionHeadConfig, get_preset
 from enfold.models.encoder import ConvStem
 from enfold.models.enfold import Enfold
@@ -110,6 +110,29 @@ def test_merged_z_tokens_are_each_block_concatenated():
     with pytest.raises(ValueError, match="z_merge 3 must tile every view"):
         tiny = get_preset("tiny")
         tiny.replace(action_head=dataclasses.replace(tiny.action_head, z_merge=3))
+
+
+def test_z_position_codes_each_merged_token_by_its_row_and_column():
+    torch.manual_seed(0)
+    config = ActionHeadConfig(num_layers=1, hidden_size=16, num_heads=2, time_embed_dim=8, action_dim=2, state_dim=3)
+    plain = ActionHead(dataclasses.replace(config, z_merge=2), z_dim=4, horizon=5, z_grid=(4, 6))
+    coded = ActionHead(dataclasses.replace(config, z_merge=2, z_position="sincos"), z_dim=4, horizon=5, z_grid=(4, 6))
+    coded.load_state_dict(plain.state_dict())  # the code is a fixed buffer outside the checkpoint: same keys
+    z, state = torch.randn(3, 24, 4), torch.randn(3, 3)
+    code = grid_sincos((2, 3), 16)  # the merged grid: 2 rows x 3 columns
+    assert torch.allclose(coded._prefix(z, state)[:, :6], plain._prefix(z, state)[:, :6] + code, atol=1e-6)
+    assert torch.equal(coded._prefix(z, state)[:, 6], plain._prefix(z, state)[:, 6])  # the state token: no code
+    rows, cols = code[:, :8].view(2, 3, 8), code[:, 8:].view(2, 3, 8)
+    assert torch.equal(rows[:, 0], rows[:, 2]) and not torch.equal(rows[0, 0], rows[1, 0])  # row half: the row
+    assert torch.equal(cols[0], cols[1]) and not torch.equal(cols[0, 0], cols[0, 1])  # column half: the column
+    assert len({tuple(c.tolist()) for c in code}) == 6  # no two tokens share a code
+    with pytest.raises(ValueError, match="divisible by 4"):
+        grid_sincos((2, 3), 18)
+    with pytest.raises(ValueError, match="needs z's patch grid"):
+        ActionHead(dataclasses.replace(config, z_position="sincos"), z_dim=4, horizon=5)
+    with pytest.raises(ValueError, match="z_position must be one of"):
+        tiny = get_preset("tiny")
+        tiny.replace(action_head=dataclasses.replace(tiny.action_head, z_position="learned"))
 
 
 def test_sampling_computes_the_context_once_per_chunk():

@@ -138,7 +138,7 @@ def _collect(args: argparse.Namespace) -> int:
             workers=args.workers,
             vcodec=args.vcodec,
             actions=not args.no_actions,
-            **_given(args, "crf", "pix_fmt", "render_scale", "action_noise"),
+            **_given(args, "crf", "pix_fmt", "render_scale", "action_noise", "scene_lookat"),
             **({} if args.scene_fovy is None else {"scene_fovy": args.scene_fovy or None}),
         )
     print(
@@ -342,6 +342,13 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--pix-fmt", choices=["yuv444p", "yuv420p"], help="chroma subsampling (default yuv444p)")
     collect.add_argument(
         "--scene-fovy", type=float, help="scene camera's vertical field of view (default 40 degrees; 0: MetaWorld's 60)"
+    )
+    collect.add_argument(
+        "--scene-lookat",
+        nargs=3,
+        type=float,
+        metavar=("X", "Y", "Z"),
+        help="turn the scene camera to face this world point, metres (default: MetaWorld's corner4 orientation)",
     )
     collect.add_argument("--render-scale", type=int, help="render k times larger and box-filter down (default 1)")
     collect.add_argument(

@@ -57,7 +57,6 @@ __all__ = [
     "MetaWorldEnv",
     "Observation",
     "expert_action",
-    "orient_image",
     "rollout_expert",
 ]
 
@@ -131,8 +130,11 @@ class MetaWorldConfig:
 
     At 64x64 the goal markers, the puck and the peg are 1-3 pixels: ``scene_fovy`` narrows the scene camera's
     vertical field of view from MetaWorld's 60 degrees (None keeps it) so they cover more pixels while the workspace
-    stays in view, and ``render_scale`` renders k times larger and averages k x k blocks (anti-aliasing: a small
-    object blends into its pixel instead of appearing or vanishing as it moves across the sampling grid).
+    stays in view, ``scene_lookat`` turns the scene camera (from where it stands) to face a point of the world
+    (metres; MetaWorld's objects and goals lie around (0, 0.7, 0.1), while corner4 faces (-0.33, 0.74, 0), left of
+    them, so that at a narrow field of view the goals leave the frame), and ``render_scale`` renders k times larger
+    and averages k x k blocks (anti-aliasing: a small object blends into its pixel instead of appearing or vanishing
+    as it moves across the sampling grid).
     """
 
     views: tuple[str, ...] = VIEW_NAMES
@@ -141,6 +143,7 @@ class MetaWorldConfig:
     scene_camera: str = "corner4"
     gripper_camera: str = "gripperPOV"
     scene_fovy: float | None = DEFAULT_SCENE_FOVY
+    scene_lookat: tuple[float, float, float] | None = None  # None: MetaWorld's orientation of the scene camera
     render_scale: int = 1
 
     def __post_init__(self) -> None:
@@ -153,6 +156,10 @@ class MetaWorldConfig:
             raise ValueError(f"max_episode_steps must be positive, got {self.max_episode_steps}")
         if self.scene_fovy is not None and not 1.0 <= self.scene_fovy <= 170.0:
             raise ValueError(f"scene_fovy must be in [1, 170] degrees (or None), got {self.scene_fovy}")
+        if self.scene_lookat is not None and (
+            len(self.scene_lookat) != 3 or not all(math.isfinite(float(v)) for v in self.scene_lookat)
+        ):
+            raise ValueError(f"scene_lookat must be a world point (x, y, z) in metres or None, got {self.scene_lookat}")
         if not isinstance(self.render_scale, int) or self.render_scale < 1:
             raise ValueError(f"render_scale must be a positive int, got {self.render_scale}")
 
@@ -195,9 +202,20 @@ class Episode:
         return len(self.action)
 
 
-def orient_image(camera: str, image: np.ndarray) -> np.ndarray:
-    """``image`` as rendered by ``camera``, upright: cameras in UPSIDE_DOWN_CAMERAS are turned by 180 degrees."""
-    return np.ascontiguousarray(image[::-1, ::-1]) if camera in UPSIDE_DOWN_CAMERAS else image
+def aim_camera(model: mujoco.MjModel, camera_id: int, target: tuple[float, float, float]) -> None:
+    """Turn a camera fixed in the world to face ``target`` from where it stands, world up as the picture's up."""
+    if model.cam_bodyid[camera_id] != 0 or model.cam_mode[camera_id] != mujoco.mjtCamLight.mjCAMLIGHT_FIXED:
+        raise ValueError(f"camera {model.camera(camera_id).name!r} moves with a body: only world cameras can be aimed")
+    name = model.camera(camera_id).name
+    forward = np.asarray(target, dtype=np.float64) - model.cam_pos[camera_id]
+    right = np.cross(forward, (0.0, 0.0, 1.0))
+    if np.linalg.norm(right) < 1e-6:
+        raise ValueError(f"cannot aim camera {name!r} at {target}: the point is on it or straight above or below it")
+    forward /= np.linalg.norm(forward)
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    axes = np.stack([right, up, -forward], axis=1)  # MuJoCo cameras look down their -z axis, y up, x right
+    mujoco.mju_mat2Quat(model.cam_quat[camera_id], axes.flatten())
 
 
 class MetaWorldEnv:
@@ -223,8 +241,12 @@ class MetaWorldEnv:
         self.action_space: Box = self._env.action_space
         self._cameras = {view: self.config.camera(view) for view in self.config.views}
         self._camera_ids = {view: _camera_id(self._env.model, camera) for view, camera in self._cameras.items()}
+        self._turned = {view: camera in UPSIDE_DOWN_CAMERAS for view, camera in self._cameras.items()}
         if self.config.scene_fovy is not None and "scene" in self._camera_ids:
             self._env.model.cam_fovy[self._camera_ids["scene"]] = self.config.scene_fovy
+        if self.config.scene_lookat is not None and "scene" in self._camera_ids:
+            aim_camera(self._env.model, self._camera_ids["scene"], self.config.scene_lookat)
+            self._turned["scene"] = False  # aimed with world up as the image's up: upright as rendered
         height, width = self.config.image_size
         scale = self.config.render_scale
         self._renderer = _make_renderer(self._env.model, height * scale, width * scale)
@@ -303,7 +325,7 @@ class MetaWorldEnv:
             image = self._renderer.render()
             if self.config.render_scale > 1:
                 image = _average_blocks(image, self.config.render_scale)
-            views[view] = orient_image(self._cameras[view], image)
+            views[view] = np.ascontiguousarray(image[::-1, ::-1]) if self._turned[view] else image
         return views
 
     def close(self) -> None:

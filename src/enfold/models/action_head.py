@@ -2,6 +2,8 @@
 
 Sequence [z tokens, state token | gamma(t) token, action tokens] with 1D RoPE. With `z_merge` k > 1 each k x k
 block of z's patch tokens is concatenated before the input projection: the same numbers in k^2 fewer tokens.
+With `z_position` "sincos" each z token's row and column on the canvas are added as a fixed sine-cosine code: RoPE
+rotates queries and keys only, so the values the action tokens read carry no position of their own.
 The prefix (z, state) attends only to itself, so its keys/values do not depend on t and are computed once per chunk
 (`context`), then reused by every Euler step; training uses the same two calls, so the cached path is the only path
 the model trains and acts with.
@@ -37,11 +39,15 @@ class ActionHead(nn.Module):
         k = config.z_merge
         if k != 1 and (z_grid is None or k < 1 or z_grid[0] % k or z_grid[1] % k):
             raise ValueError(f"action_head.z_merge {k} does not tile z's patch grid {z_grid}")
+        if config.z_position != "none" and z_grid is None:
+            raise ValueError(f"action_head.z_position {config.z_position!r} needs z's patch grid (z_grid)")
         self.config = config
         self.horizon = horizon
         self.z_grid = z_grid
         self.schedule = FlowSchedule(config.num_train_timesteps, config.flow_shift)
         self.z_proj = nn.Linear(z_dim * k * k, config.hidden_size)
+        position = grid_sincos((z_grid[0] // k, z_grid[1] // k), config.hidden_size) if z_grid else None
+        self.register_buffer("z_position", position if config.z_position == "sincos" else None, persistent=False)
         self.state_proj = nn.Linear(config.state_dim * state_history, config.hidden_size)
         self.time_embed = TimeEmbedding(config.time_embed_dim, config.hidden_size)
         self.action_in = nn.Linear(config.action_dim, config.hidden_size)
@@ -63,7 +69,10 @@ class ActionHead(nn.Module):
             b, _, d = z.shape
             h, w = self.z_grid
             z = z.reshape(b, h // k, k, w // k, k, d).permute(0, 1, 3, 2, 4, 5).reshape(b, h * w // (k * k), k * k * d)
-        return torch.cat([self.z_proj(z), self.state_proj(state.to(z.dtype)).unsqueeze(1)], dim=1)
+        tokens = self.z_proj(z)
+        if self.z_position is not None:
+            tokens = tokens + self.z_position.to(tokens.dtype)
+        return torch.cat([tokens, self.state_proj(state.to(z.dtype)).unsqueeze(1)], dim=1)
 
     def context(self, z: torch.Tensor, state: torch.Tensor) -> Context:
         """Keys/values of the prefix [z tokens, state token] in every block. z: (B, N, z_dim); state: (B, S)."""
@@ -143,6 +152,20 @@ class ActionHead(nn.Module):
         """`sample` without the prefix cache: every Euler step runs the whole sequence (reference and baseline)."""
         noise, sigmas = self._start(z, num_steps, noise, generator)
         return euler_sample(lambda x, s: self.velocity_uncached(x, s, z, state).float(), noise, sigmas)
+
+
+def grid_sincos(grid: tuple[int, int], dim: int) -> torch.Tensor:
+    """(rows x columns, dim): half of each token's code the sines and cosines of its row, half those of its column
+    (frequencies 1 / 10000^(i / (dim / 4)), as a 2D ViT's fixed position embedding), tokens in raster order."""
+    if dim % 4:
+        raise ValueError(f"a 2D sine-cosine position code needs a width divisible by 4, got {dim}")
+    rows, cols = torch.meshgrid(torch.arange(grid[0]), torch.arange(grid[1]), indexing="ij")
+    inv_freq = 1.0 / 10000 ** (torch.arange(dim // 4, dtype=torch.float32) / (dim // 4))
+    codes = []
+    for axis in (rows, cols):
+        angles = axis.reshape(-1, 1).float() * inv_freq
+        codes += [angles.sin(), angles.cos()]
+    return torch.cat(codes, dim=-1)
 
 
 def _masked_block(

@@ -133,6 +133,9 @@ class ActionHeadConfig:
     # deterministic chunk per observation), which trades the chunks' diversity for precision.
     noise_scale: float = 1.0
     z_merge: int = 1  # k > 1: each k x k block of z's patch tokens is one input token (concatenated, then projected)
+    # "sincos": a fixed 2D sine-cosine code of each (merged) z token's row and column is added after the projection.
+    # RoPE moves only queries and keys, so without it an attended token's value says what is there, never where.
+    z_position: str = "none"
 
 
 @dataclass(frozen=True)
@@ -172,6 +175,7 @@ class DataConfig:
 
 IMAGE_FITS = ("resize", "crop")
 VARIANTS = ("multi-level", "single-level", "future-pixels", "action-only", "video-only")
+Z_POSITIONS = ("none", "sincos")  # action_head.z_position
 
 
 @dataclass(frozen=True)
@@ -433,6 +437,10 @@ def _validate(config: EnfoldConfig) -> None:
         raise ValueError(
             f"{name}: action_head.z_merge {k} must tile every view's patch grid (each view's size and offset a "
             f"multiple of {p * k} px), so that no merged token spans two views"
+        )
+    if config.action_head.z_position not in Z_POSITIONS:
+        raise ValueError(
+            f"{name}: action_head.z_position must be one of {Z_POSITIONS}, got {config.action_head.z_position!r}"
         )
     check_noise_scale(config.action_head.noise_scale, f"{name}: action_head.noise_scale")
     if not 0 < t.replan_steps <= t.action_horizon:
