@@ -10,12 +10,12 @@ import pytest
 
 from enfold.envs import rendering
 from enfold.envs.metaworld import (
+    DEFAULT_VIEWS,
     MT10_EXPERTS,
     MT10_TASKS,
     POST_SUCCESS_STEPS,
     RAW_OBS_DIM,
     STATE_DIM,
-    VIEW_NAMES,
     MetaWorldConfig,
     MetaWorldEnv,
     expert_action,
@@ -62,7 +62,7 @@ def test_seed_alone_determines_the_initial_state(push_env):
     for same in (again, elsewhere):
         np.testing.assert_array_equal(same["raw"], first["raw"])
         np.testing.assert_array_equal(same["state"], first["state"])
-        for view in VIEW_NAMES:
+        for view in DEFAULT_VIEWS:
             np.testing.assert_array_equal(same["views"][view], first["views"][view])
     np.testing.assert_array_equal(np.stack(replay), np.stack(trajectory))
     # raw[4:7] is the puck, raw[-3:] the goal: both are drawn from the seed.
@@ -73,7 +73,7 @@ def test_seed_alone_determines_the_initial_state(push_env):
 
 def test_views_have_the_configured_shape_and_content(push_env):
     obs = push_env.reset(seed=0)
-    assert set(obs["views"]) == set(VIEW_NAMES)
+    assert set(obs["views"]) == set(DEFAULT_VIEWS)
     for view, image in obs["views"].items():
         assert image.shape == (*SIZE, 3) and image.dtype == np.uint8, view
         assert image.std() > 10, f"{view} looks blank"
@@ -121,20 +121,37 @@ def test_scene_view_is_upright_and_unmirrored(push_env):
     assert _upright_pixel(push_env, "scene", goal + np.array([0, 0, 0.2]))[0] < row - 5
 
 
-def test_scene_camera_aimed_at_a_point_sees_it_centred_and_upright():
-    aimed = MetaWorldConfig(image_size=SIZE, scene_fovy=32.0, scene_lookat=(0.0, 0.7, 0.1))
+def test_cameras_aimed_at_a_point_see_it_centred_and_upright():
+    target = (0.0, 0.7, 0.1)
+    aimed = MetaWorldConfig(
+        views=("scene", "side"),
+        image_size=SIZE,
+        scene_fovy=32.0,
+        scene_lookat=target,
+        side_fovy=24.0,
+        side_lookat=target,
+    )
     with MetaWorldEnv("push-v3", aimed) as env:
         obs = env.reset(seed=0)
         assert env.model.cam_pos[env._camera_ids["scene"]] == pytest.approx([0.75, 0.075, 0.7])  # where it stood
-        row, col = _upright_pixel(env, "scene", np.array([0.0, 0.7, 0.1]))
-        assert (row, col) == (pytest.approx(SIZE[0] / 2), pytest.approx(SIZE[1] / 2))
-        goal_row, goal_col = _upright_pixel(env, "scene", obs["raw"][-3:])
-        assert _is_green(obs["views"]["scene"], goal_row, goal_col), "the goal is not where the aimed camera sees it"
-        assert not _is_green(obs["views"]["scene"], SIZE[0] - goal_row, SIZE[1] - goal_col)  # not turned by 180
-        assert _upright_pixel(env, "scene", obs["raw"][-3:] + np.array([0, 0, 0.2]))[0] < goal_row - 5  # up is up
+        for view in ("scene", "side"):
+            row, col = _upright_pixel(env, view, np.array(target))
+            assert (row, col) == (pytest.approx(SIZE[0] / 2), pytest.approx(SIZE[1] / 2)), view
+            goal_row, goal_col = _upright_pixel(env, view, obs["raw"][-3:])
+            assert _is_green(obs["views"][view], goal_row, goal_col), f"{view}: the goal is not where it is aimed"
+            assert not _is_green(obs["views"][view], SIZE[0] - goal_row, SIZE[1] - goal_col), view  # not turned
+            assert _upright_pixel(env, view, obs["raw"][-3:] + np.array([0, 0, 0.2]))[0] < goal_row - 5  # up is up
+    with MetaWorldEnv("push-v3", MetaWorldConfig(views=("side",), image_size=SIZE)) as env:  # MetaWorld's corner
+        obs = env.reset(seed=0)
+        goal_row, goal_col = _upright_pixel(env, "side", obs["raw"][-3:])
+        assert (
+            0 <= goal_row < SIZE[0] and 0 <= goal_col < SIZE[1] and _is_green(obs["views"]["side"], goal_row, goal_col)
+        )
     assert MetaWorldConfig.from_dict({"scene_lookat": [0.0, 0.7, 0.1]}).scene_lookat == (0.0, 0.7, 0.1)
     with pytest.raises(ValueError, match="scene_lookat must be a world point"):
         MetaWorldConfig(scene_lookat=(0.0, 0.7))
+    with pytest.raises(ValueError, match="side_fovy must be in"):
+        MetaWorldConfig(side_fovy=200.0)
     with pytest.raises(ValueError, match="moves with a body"):
         MetaWorldEnv("push-v3", MetaWorldConfig(scene_camera="gripperPOV", scene_lookat=(0.0, 0.7, 0.1)))
     with pytest.raises(ValueError, match="straight above or below"):
@@ -271,7 +288,7 @@ def test_scene_camera_zoom_and_supersampling():
     with MetaWorldEnv("push-v3", MetaWorldConfig(image_size=(32, 32), render_scale=2)) as env:
         small = env.reset(seed=3)["views"]
     assert not np.array_equal(wide_view, small["scene"])  # the zoom changes the picture
-    for view in VIEW_NAMES:  # rendered at 2x and box-filtered: the mean of each 2x2 block, rounded
+    for view in DEFAULT_VIEWS:  # rendered at 2x and box-filtered: the mean of each 2x2 block, rounded
         expected = (large[view].reshape(32, 2, 32, 2, 3).astype(np.float32).mean(axis=(1, 3)) + 0.5).astype(np.uint8)
         assert small[view].shape == (32, 32, 3) and np.array_equal(small[view], expected), view
     with pytest.raises(ValueError, match="render_scale"):
@@ -294,7 +311,7 @@ def test_step_without_rendering_keeps_the_simulation():
     assert all(obs["views"] == {} for obs in skipped)
     for a, b in zip([*skipped, rendered_after_skips], full, strict=True):
         np.testing.assert_array_equal(a["raw"], b["raw"])  # the simulation does not depend on rendering
-    for view in VIEW_NAMES:
+    for view in DEFAULT_VIEWS:
         np.testing.assert_array_equal(rendered_after_skips["views"][view], full[-1]["views"][view])
 
 

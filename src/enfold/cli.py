@@ -138,7 +138,9 @@ def _collect(args: argparse.Namespace) -> int:
             workers=args.workers,
             vcodec=args.vcodec,
             actions=not args.no_actions,
-            **_given(args, "crf", "pix_fmt", "render_scale", "action_noise", "scene_lookat"),
+            **_given(
+                args, "crf", "pix_fmt", "render_scale", "action_noise", "scene_lookat", "side_fovy", "side_lookat"
+            ),
             **({} if args.scene_fovy is None else {"scene_fovy": args.scene_fovy or None}),
         )
     print(
@@ -332,7 +334,13 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument(
         "--tasks", nargs="+", help="MetaWorld v3 tasks (default: the ten of MT10; any of the 50 with a scripted expert)"
     )
-    collect.add_argument("--views", nargs="+", default=["scene", "gripper"], choices=["scene", "gripper"])
+    collect.add_argument(
+        "--views",
+        nargs="+",
+        default=["scene", "gripper"],
+        choices=["scene", "gripper", "side"],
+        help="cameras to record (side: MetaWorld's 'corner', from the front left; default scene gripper)",
+    )
     collect.add_argument("--resolution", nargs=2, type=int, default=[64, 64], metavar=("HEIGHT", "WIDTH"))
     collect.add_argument("--max-steps", type=int, default=300, help="episode step limit")
     collect.add_argument("--seed", type=int, default=0, help="offset of the collection seeds")
@@ -349,6 +357,10 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         metavar=("X", "Y", "Z"),
         help="turn the scene camera to face this world point, metres (default: MetaWorld's corner4 orientation)",
+    )
+    collect.add_argument("--side-fovy", type=float, help="the side camera's vertical field of view (default 45)")
+    collect.add_argument(
+        "--side-lookat", nargs=3, type=float, metavar=("X", "Y", "Z"), help="turn the side camera to face this point"
     )
     collect.add_argument("--render-scale", type=int, help="render k times larger and box-filter down (default 1)")
     collect.add_argument(

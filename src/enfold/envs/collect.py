@@ -69,15 +69,17 @@ def collect_metaworld(
     pix_fmt: str = LOSSLESS_PIX_FMT,
     scene_fovy: float | None = DEFAULT_SCENE_FOVY,
     scene_lookat: tuple[float, float, float] | None = None,
+    side_fovy: float | None = None,
+    side_lookat: tuple[float, float, float] | None = None,
     render_scale: int = 1,
     actions: bool = True,
     action_noise: float = 0.0,
 ) -> CollectionReport:
     """``crf``/``pix_fmt`` default to lossless H.264: evaluation feeds the policy raw renders, so training frames
     that keep the 1-3 pixel targets are the same images (LeRobot's crf 30 4:2:0 loses them at 64x64); the files stay
-    small (~0.1 MB per demonstration). ``scene_fovy``, ``scene_lookat`` and ``render_scale`` go to `MetaWorldConfig`
-    and are recorded in meta/enfold_collection.json, from which training copies them to the control export for
-    evaluation.
+    small (~0.1 MB per demonstration). The cameras' settings (``scene_fovy``, ``scene_lookat``, ``side_*``) and
+    ``render_scale`` go to `MetaWorldConfig` and are recorded in meta/enfold_collection.json, from which training
+    copies them to the control export for evaluation.
     ``actions=False`` leaves the action feature out: a pool of action-free video (`enfold train --video-dataset`).
     ``action_noise`` > 0 perturbs the executed hand motion while recording the expert's action (`rollout_expert`);
     a noisy demonstration that fails is dropped and replaced like any other."""
@@ -100,6 +102,8 @@ def collect_metaworld(
         max_episode_steps=max_episode_steps,
         scene_fovy=scene_fovy,
         scene_lookat=None if scene_lookat is None else tuple(scene_lookat),
+        side_fovy=side_fovy,
+        side_lookat=None if side_lookat is None else tuple(side_lookat),
         render_scale=render_scale,
     )
     features = {

@@ -42,6 +42,7 @@ from metaworld.sawyer_xyz_env import SawyerXYZEnv
 __all__ = [
     "ALL_TASKS",
     "DEFAULT_SCENE_FOVY",
+    "DEFAULT_VIEWS",
     "EXPERTS",
     "GL_BACKEND",
     "MOVABLE_OBJECT_TASKS",
@@ -95,7 +96,8 @@ ALL_TASKS: Mapping[str, str] = types.MappingProxyType(
 EXPERTS: Mapping[str, type[Policy]] = types.MappingProxyType({task: ENV_POLICY_MAP[task] for task in ALL_TASKS})
 MT10_EXPERTS: Mapping[str, type[Policy]] = types.MappingProxyType({task: EXPERTS[task] for task in MT10_TASKS})
 
-VIEW_NAMES = ("scene", "gripper")
+VIEW_NAMES = ("scene", "gripper", "side")
+DEFAULT_VIEWS = ("scene", "gripper")
 STATE_DIM = 4  # hand xyz (raw[0:3]) and gripper opening in [0, 1] (raw[3]), MetaWorld's proprioceptive part
 RAW_OBS_DIM = 39  # (hand, gripper, objects) now and one step before (18 + 18), then the goal position (3)
 ACTION_DIM = 4  # hand xyz displacement and gripper effort, each in [-1, 1]
@@ -137,13 +139,18 @@ class MetaWorldConfig:
     as it moves across the sampling grid).
     """
 
-    views: tuple[str, ...] = VIEW_NAMES
+    views: tuple[str, ...] = DEFAULT_VIEWS
     image_size: tuple[int, int] = (64, 64)  # (height, width)
     max_episode_steps: int = 300
     scene_camera: str = "corner4"
     gripper_camera: str = "gripperPOV"
     scene_fovy: float | None = DEFAULT_SCENE_FOVY
     scene_lookat: tuple[float, float, float] | None = None  # None: MetaWorld's orientation of the scene camera
+    # A second fixed camera from the other side (not rendered unless "side" is in views): one view cannot tell how far
+    # along its line of sight a point in the air lies (reach's and pick-place's goals), two views from apart can.
+    side_camera: str = "corner"
+    side_fovy: float | None = None
+    side_lookat: tuple[float, float, float] | None = None
     render_scale: int = 1
 
     def __post_init__(self) -> None:
@@ -154,12 +161,14 @@ class MetaWorldConfig:
             raise ValueError(f"image_size must be (height, width) of positive ints, got {self.image_size}")
         if self.max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be positive, got {self.max_episode_steps}")
-        if self.scene_fovy is not None and not 1.0 <= self.scene_fovy <= 170.0:
-            raise ValueError(f"scene_fovy must be in [1, 170] degrees (or None), got {self.scene_fovy}")
-        if self.scene_lookat is not None and (
-            len(self.scene_lookat) != 3 or not all(math.isfinite(float(v)) for v in self.scene_lookat)
+        for view, fovy, lookat in (
+            ("scene", self.scene_fovy, self.scene_lookat),
+            ("side", self.side_fovy, self.side_lookat),
         ):
-            raise ValueError(f"scene_lookat must be a world point (x, y, z) in metres or None, got {self.scene_lookat}")
+            if fovy is not None and not 1.0 <= fovy <= 170.0:
+                raise ValueError(f"{view}_fovy must be in [1, 170] degrees (or None), got {fovy}")
+            if lookat is not None and (len(lookat) != 3 or not all(math.isfinite(float(v)) for v in lookat)):
+                raise ValueError(f"{view}_lookat must be a world point (x, y, z) in metres or None, got {lookat}")
         if not isinstance(self.render_scale, int) or self.render_scale < 1:
             raise ValueError(f"render_scale must be a positive int, got {self.render_scale}")
 
@@ -174,7 +183,13 @@ class MetaWorldConfig:
 
     def camera(self, view: str) -> str:
         """The MuJoCo camera that renders ``view``."""
-        return {"scene": self.scene_camera, "gripper": self.gripper_camera}[view]
+        return {"scene": self.scene_camera, "gripper": self.gripper_camera, "side": self.side_camera}[view]
+
+    def aim(self, view: str) -> tuple[float | None, tuple[float, float, float] | None]:
+        """(field of view, look-at point) set for ``view``'s camera; None keeps MetaWorld's."""
+        return {"scene": (self.scene_fovy, self.scene_lookat), "side": (self.side_fovy, self.side_lookat)}.get(
+            view, (None, None)
+        )
 
 
 class Observation(TypedDict):
@@ -242,11 +257,13 @@ class MetaWorldEnv:
         self._cameras = {view: self.config.camera(view) for view in self.config.views}
         self._camera_ids = {view: _camera_id(self._env.model, camera) for view, camera in self._cameras.items()}
         self._turned = {view: camera in UPSIDE_DOWN_CAMERAS for view, camera in self._cameras.items()}
-        if self.config.scene_fovy is not None and "scene" in self._camera_ids:
-            self._env.model.cam_fovy[self._camera_ids["scene"]] = self.config.scene_fovy
-        if self.config.scene_lookat is not None and "scene" in self._camera_ids:
-            aim_camera(self._env.model, self._camera_ids["scene"], self.config.scene_lookat)
-            self._turned["scene"] = False  # aimed with world up as the image's up: upright as rendered
+        for view, camera_id in self._camera_ids.items():
+            fovy, lookat = self.config.aim(view)
+            if fovy is not None:
+                self._env.model.cam_fovy[camera_id] = fovy
+            if lookat is not None:
+                aim_camera(self._env.model, camera_id, lookat)
+                self._turned[view] = False  # aimed with world up as the image's up: upright as rendered
         height, width = self.config.image_size
         scale = self.config.render_scale
         self._renderer = _make_renderer(self._env.model, height * scale, width * scale)
