@@ -334,7 +334,7 @@ def test_bad_inputs_are_named(control, tmp_path):
     with pytest.raises(EvalSetupError, match=r"preset 'tiny-other'\) does not fit metaworld-mt10") as info:
         run(other_dir)
     message = str(info.value)
-    assert "['front', 'wrist']" in message and "['scene', 'gripper']" in message
+    assert "['front', 'wrist']" in message and "['scene', 'gripper', 'side']" in message
     assert "state_dim 8 vs metaworld-mt10's 4" in message and "action_dim 7 vs metaworld-mt10's 4" in message
 
     mixed = tmp_path / "mixed"  # tiny's config.json over the other preset's weights

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from conftest import TINY_FEATURES, write_synthetic_dataset
 from enfold.data.lerobot import DatasetError, LeRobotDataset
 from enfold.data.stats import Normalizer
 from enfold.data.windows import EnfoldWindows, FrameCache, collate_windows, window_indices, windows_loader
+from enfold.models.config import ViewLayout
 
 
 def test_window_indices_pad_and_stride():
@@ -122,3 +124,20 @@ def test_worker_processes_decode_after_the_parent_did(tiny_dataset, tiny_config)
     windows[0]  # the parent decodes first, as a training run's validation would
     batch = next(iter(windows_loader(windows, batch_size=4, num_workers=2)))
     assert batch.video["scene"].shape == (4, 9, 3, 64, 64)
+
+
+def test_a_camera_no_view_reads_is_named(tmp_path, tiny_config):
+    from conftest import synthetic_episode
+    from enfold.data.lerobot import LeRobotWriter
+
+    features = {**TINY_FEATURES, "observation.images.side": {"dtype": "video", "shape": [64, 64, 3]}}
+    with LeRobotWriter(tmp_path / "three", fps=20, features=features, robot_type="sawyer") as writer:
+        episode = synthetic_episode(12, seed=0)
+        writer.add_episode({**episode, "observation.images.side": episode["observation.images.scene"]}, "reach")
+        writer.finalize()
+    with pytest.warns(UserWarning, match=r"\['observation.images.side'\] are not views of config 'tiny'"):
+        EnfoldWindows(LeRobotDataset(tmp_path / "three"), tiny_config)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # every camera read: nothing to say
+        side = ViewLayout("side", 64, 64, 0, 128)
+        EnfoldWindows(LeRobotDataset(tmp_path / "three"), tiny_config.replace(views=(*tiny_config.views, side)))

@@ -17,6 +17,7 @@ from __future__ import annotations
 import gc
 import hashlib
 import json
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -184,6 +185,14 @@ class EnfoldWindows(torch.utils.data.Dataset):
         labelled: bool = True,
     ) -> None:
         check_dataset_fits(dataset, config, labelled)
+        read = {config.data.image_key(view.name) for view in config.views}
+        unread = [key for key in dataset.camera_keys if key not in read]
+        if unread:  # e.g. a collection with a third camera trained with a two-view preset
+            warnings.warn(
+                f"{dataset.root}: camera features {unread} are not views of config {config.name!r}, so nothing reads "
+                f"them; `enfold config init --dataset {dataset.root}` writes a config with every camera",
+                stacklevel=2,
+            )
         self.dataset, self.config, self.labelled = dataset, config, labelled
         self.frame_cache = frame_cache
         self.latent_cache = latent_cache  # given: samples carry the VAE latents of their clip, never the clip itself
