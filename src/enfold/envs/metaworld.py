@@ -219,9 +219,9 @@ class Episode:
 
 def aim_camera(model: mujoco.MjModel, camera_id: int, target: tuple[float, float, float]) -> None:
     """Turn a camera fixed in the world to face ``target`` from where it stands, world up as the picture's up."""
-    if model.cam_bodyid[camera_id] != 0 or model.cam_mode[camera_id] != mujoco.mjtCamLight.mjCAMLIGHT_FIXED:
-        raise ValueError(f"camera {model.camera(camera_id).name!r} moves with a body: only world cameras can be aimed")
     name = model.camera(camera_id).name
+    if model.cam_bodyid[camera_id] != 0 or model.cam_mode[camera_id] != mujoco.mjtCamLight.mjCAMLIGHT_FIXED:
+        raise ValueError(f"camera {name!r} moves with a body: only world cameras can be aimed")
     forward = np.asarray(target, dtype=np.float64) - model.cam_pos[camera_id]
     right = np.cross(forward, (0.0, 0.0, 1.0))
     if np.linalg.norm(right) < 1e-6:

@@ -46,8 +46,10 @@ class ActionHead(nn.Module):
         self.z_grid = z_grid
         self.schedule = FlowSchedule(config.num_train_timesteps, config.flow_shift)
         self.z_proj = nn.Linear(z_dim * k * k, config.hidden_size)
-        position = grid_sincos((z_grid[0] // k, z_grid[1] // k), config.hidden_size) if z_grid else None
-        self.register_buffer("z_position", position if config.z_position == "sincos" else None, persistent=False)
+        position = (
+            grid_sincos((z_grid[0] // k, z_grid[1] // k), config.hidden_size) if config.z_position == "sincos" else None
+        )
+        self.register_buffer("z_position", position, persistent=False)
         self.state_proj = nn.Linear(config.state_dim * state_history, config.hidden_size)
         self.time_embed = TimeEmbedding(config.time_embed_dim, config.hidden_size)
         self.action_in = nn.Linear(config.action_dim, config.hidden_size)
