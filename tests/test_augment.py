@@ -6,7 +6,7 @@ import torch
 
 from conftest import make_batch
 from enfold import get_preset
-from enfold.data.augment import random_shift, shift_images
+from enfold.data.augment import random_shift, shift_images, task_shift
 
 
 def test_shift_images_is_a_replicate_padded_crop():
@@ -46,3 +46,21 @@ def test_random_shift_moves_each_view_and_its_clip_together():
     assert all(torch.equal(again.views[k], shifted.views[k]) for k in shifted.views)  # seeded: resumable
     latents_only = random_shift(batch.__class__(**{**batch.__dict__, "video": None}), 4, torch.Generator())
     assert latents_only.video is None  # over a latent cache only the current frames move
+
+
+def test_task_shift_gives_the_head_shifted_views_and_leaves_the_rest():
+    config = get_preset("tiny")
+    batch = make_batch(config, batch_size=4)
+    assert task_shift(batch, pad=0) is batch and batch.task_views is None
+    shifted = task_shift(batch, pad=3, generator=torch.Generator().manual_seed(0))
+    assert shifted.views is batch.views and shifted.video is batch.video  # encoder and teacher: as recorded
+    assert set(shifted.task_views) == set(batch.views)
+    moved = 0
+    for name, views in shifted.task_views.items():
+        assert views.shape == batch.views[name].shape
+        for i in range(4):
+            candidates = [shift_images(batch.views[name][i : i + 1], torch.tensor([[dy, dx]]), 3)[0]
+                          for dy in range(7) for dx in range(7)]  # fmt: skip
+            assert any(torch.equal(c, views[i]) for c in candidates)
+            moved += int(not torch.equal(views[i], batch.views[name][i]))
+    assert moved >= 6  # of 8 samples x views, an unshifted draw has probability 1/49 each

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import enfold.models.enfold as enfold_module
-from conftest import CallCounter
+from conftest import CallCounter, make_batch
 from enfold import Enfold
 from enfold.models.config import VARIANTS
 
@@ -129,3 +129,45 @@ def test_one_generator_forward_per_step_and_detached_target(tiny_model, tiny_bat
     assert (seen["target"].var(-1, unbiased=False) - 1).abs().max() < 1e-2
     losses.total.backward()
     assert generator_calls.count == 1  # backward does not re-run the generator
+
+
+def test_task_shift_feeds_the_task_head_alone_and_keeps_the_routes(tiny_model, tiny_batch):
+    from enfold.data.augment import task_shift
+
+    def losses(batch):
+        tiny_model.zero_grad(set_to_none=True)
+        return tiny_model.compute_losses(batch, generator=torch.Generator().manual_seed(0))
+
+    base = losses(tiny_batch).as_floats()
+    assert losses(dataclasses.replace(tiny_batch, task_views=tiny_batch.views)).as_floats() == pytest.approx(base)
+    shifted = task_shift(tiny_batch, 4, torch.Generator().manual_seed(1))
+    assert shifted.views is tiny_batch.views and shifted.video is tiny_batch.video
+    moved = losses(shifted)
+    assert moved.g2r.item() == pytest.approx(base["g2r"]) and moved.r2g.item() == pytest.approx(base["r2g"])
+    assert moved.action.item() != pytest.approx(base["action"])  # the head reads the shifted views' z
+    moved.action.backward()
+    assert _grad_norms(tiny_model.encoder) == 0 and _grad_norms(tiny_model.action_head) > 0
+    losses(shifted).g2r.backward()
+    assert _grad_norms(tiny_model.encoder) > 0 and _grad_norms(tiny_model.action_head) == 0
+
+
+def test_action_only_reads_the_task_views_with_its_encoder(tiny_config, tiny_batch, text_encoder):
+    config = tiny_config.replace(loss=dataclasses.replace(tiny_config.loss, variant="action-only"))
+    torch.manual_seed(0)
+    model = Enfold(config, text_encoder=text_encoder)
+    other = make_batch(tiny_config, seed=3).views
+    with_task = model.compute_losses(
+        dataclasses.replace(tiny_batch, task_views=other), torch.Generator().manual_seed(0)
+    )
+    as_views = model.compute_losses(dataclasses.replace(tiny_batch, views=other), torch.Generator().manual_seed(0))
+    assert with_task.action.item() == pytest.approx(as_views.action.item())  # its encoder is the task's: same input
+    assert with_task.action.item() != pytest.approx(
+        model.compute_losses(tiny_batch, torch.Generator().manual_seed(0)).action.item()
+    )
+    with_task.action.backward()
+    assert _grad_norms(model.encoder) > 0
+    with pytest.raises(ValueError, match="random_shift shifts all"):
+        tiny_config.replace(training=dataclasses.replace(tiny_config.training, task_shift=4, random_shift=4))
+    bad = {k: v[..., :-1] for k, v in tiny_batch.views.items()}
+    with pytest.raises(ValueError, match=r"task_views\["):
+        model.compute_losses(dataclasses.replace(tiny_batch, task_views=bad))

@@ -4,6 +4,11 @@
 random offset, one offset per sample and view, shared by the current frame and the frames of its future clip, so the
 clip stays a consistent video of the shifted scene. Latents precomputed by the VAE cannot follow the shift: over a
 latent cache only the encoder's current frames move (the teacher sees the scene where it is).
+
+`task_shift` keeps the encoder's and the teacher's input as recorded and gives the task head a shifted copy of the
+current views (`EnfoldBatch.task_views`): the head, the only part the action loss trains, learns to act from small
+shifts of the scene while G2R's target stays aligned with the frame the encoder sees. (The action-only variant's
+encoder is on the task's route and reads `task_views` itself: for it, the same as `random_shift`.)
 """
 
 from __future__ import annotations
@@ -36,3 +41,14 @@ def random_shift(batch: EnfoldBatch, pad: int, generator: torch.Generator | None
         if video is not None:
             video[name] = shift_images(batch.video[name], offsets, pad)
     return dataclasses.replace(batch, views=views, video=video)
+
+
+def task_shift(batch: EnfoldBatch, pad: int, generator: torch.Generator | None = None) -> EnfoldBatch:
+    """The batch with `task_views`: each current view shifted by up to `pad` pixels (views and clip unchanged)."""
+    if pad <= 0:
+        return batch
+    task_views = {}
+    for name, images in batch.views.items():
+        offsets = torch.randint(0, 2 * pad + 1, (images.shape[0], 2), generator=generator)
+        task_views[name] = shift_images(images, offsets, pad)
+    return dataclasses.replace(batch, task_views=task_views)

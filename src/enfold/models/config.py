@@ -206,6 +206,10 @@ class TrainingConfig:
     weight_decay: float = 0.01
     precision: str = "bf16"
     random_shift: int = 0  # DrQ augmentation: pad each view by this many pixels, crop back at a random offset
+    # DrQ for the task route alone: Enfold's head reads z of a shifted copy (a second, gradient-free encoder pass) while
+    # U, G2R and the teacher see the scene where it is (a latent cache stays consistent); action-only's encoder, on
+    # the task route, reads the shifted copy itself
+    task_shift: int = 0
 
 
 @dataclass(frozen=True)
@@ -426,6 +430,11 @@ def _validate(config: EnfoldConfig) -> None:
     for layer in config.teacher_taps:
         if not 0 <= layer < config.generator.num_layers:
             raise ValueError(f"{name}: teacher block {layer} outside 0..{config.generator.num_layers - 1}")
+    tr = config.training
+    if tr.random_shift < 0 or tr.task_shift < 0:
+        raise ValueError(f"{name}: training.random_shift and training.task_shift are paddings in pixels, >= 0")
+    if tr.task_shift and tr.random_shift:
+        raise ValueError(f"{name}: training.task_shift shifts the task head's input only; random_shift shifts all")
     if config.data.normalization not in ("mean_std", "quantile"):
         raise ValueError(f"{name}: data.normalization must be 'mean_std' or 'quantile'")
     if config.data.image_fit not in IMAGE_FITS:

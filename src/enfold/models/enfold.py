@@ -81,6 +81,7 @@ class EnfoldBatch:
     action_labelled: torch.Tensor | None = None  # (B,) False: a window of action-free video (no action loss)
     video: Mapping[str, torch.Tensor] | None = None
     video_latents: torch.Tensor | None = None
+    task_views: Mapping[str, torch.Tensor] | None = None  # the task head's own (augmented) views; None: `views`
 
 
 @dataclass
@@ -258,13 +259,19 @@ class Enfold(nn.Module):
         batch_size, device = batch.state.shape[0], self.device
         text = batch.text.to(device) if batch.text is not None else self.encode_text(batch.instruction, batch_size)
         state, actions = batch.state.to(device).float(), batch.actions.to(device).float()
-        encoded = self.encoder(self.canvas(batch.views), text.pooled)
         variant = cfg.loss.variant
+        task_views = batch.views if batch.task_views is None else batch.task_views  # training.task_shift's
+        # action-only's encoder is on the task's route, so it reads the task's views; Enfold's U sees them as recorded
+        encoded = self.encoder(self.canvas(task_views if variant == "action-only" else batch.views), text.pooled)
         zero = encoded.z.new_zeros(())
+        z_task_input = encoded.z
+        if variant != "action-only" and batch.task_views is not None:  # the head reads U of its own views
+            with torch.no_grad():
+                z_task_input = self.encoder(self.canvas(task_views), text.pooled).z
 
         # ---- Eq. (gradient_flow): the only stop-gradients of Enfold -------------------------------------------
         z_for_generator = None if variant == "video-only" else encoded.z.detach()  # R2G never shapes U
-        z_for_task = encoded.z if variant == "action-only" else encoded.z.detach()  # the task head is a readout
+        z_for_task = encoded.z if variant == "action-only" else z_task_input.detach()  # the task head is a readout
         # (the G2R target is detached below: G2R trains U and F only, never G)
 
         loss_g2r = loss_r2g = zero
@@ -325,6 +332,8 @@ class Enfold(nn.Module):
                 f"actions have shape {tuple(batch.actions.shape)}; expected "
                 f"({batch_size}, {cfg.temporal.action_horizon}, {cfg.action_head.action_dim})"
             )
+        if batch.task_views is not None:
+            self._check_views(batch.task_views, "task_views")
         if batch.action_labelled is not None:
             if tuple(batch.action_labelled.shape) != (batch_size,):
                 raise ValueError(

@@ -22,7 +22,7 @@ from typing import Any
 
 import torch
 
-from ..data.augment import random_shift
+from ..data.augment import random_shift, task_shift
 from ..data.lerobot import DatasetError, LeRobotDataset
 from ..data.stats import Normalizer
 from ..data.windows import (
@@ -285,6 +285,7 @@ def train_step(run: _Run, stream: Iterator[EnfoldBatch]) -> dict[str, float]:
         with sync, accelerator.autocast():
             noise = _step_generator(cfg.seed, state.step, micro, accelerator.process_index)
             batch = random_shift(batch, run.config.training.random_shift, noise)
+            batch = task_shift(batch, run.config.training.task_shift, noise)
             losses = run.ddp_model(batch, generator=noise, generator_only=cfg.generator_warmup)
             _stop_if_not_finite(run, losses)
             accelerator.backward(losses.total / cfg.grad_accum)
@@ -369,7 +370,8 @@ def _prepare(cfg: TrainConfig) -> _Run:
     if latent_caches and config.training.random_shift:
         warnings.warn(
             "training.random_shift over a latent cache shifts only the encoder's frames: the teacher's clip stays "
-            "unshifted (on the embedded benchmark this cost Enfold 9 points; README, 'The recipe')",
+            "unshifted (on the embedded benchmark this cost Enfold 9 points; README, 'The recipe'); "
+            "training.task_shift shifts the task head's input alone",
             stacklevel=2,
         )
     video_windows, video_per_batch = _video_windows(cfg, config, dataset, model, per_rank)
