@@ -324,3 +324,15 @@ def test_every_metaworld_task_has_an_instruction_and_an_expert():
     assert episode.success and episode.instruction == "reach wall"
     with pytest.raises(ValueError, match="unknown MetaWorld task 'nope-v3'"):
         MetaWorldEnv("nope-v3")
+
+
+@pytest.mark.parametrize("task", ["drawer-open-v3", "window-close-v3"])
+def test_reset_observes_the_scene_as_placed(task):
+    # MetaWorld's own reset observation of these tasks predates its last placement (hand off by up to 0.2 m)
+    with MetaWorldEnv(task, MetaWorldConfig(views=("scene",), image_size=(32, 32))) as env:
+        first = env.reset(seed=2)["raw"]
+        np.testing.assert_allclose(first[:3], env._env.get_endeff_pos(), atol=1e-9)
+        np.testing.assert_allclose(first[4:7], env._env._get_pos_objects()[:3], atol=1e-9)
+        np.testing.assert_array_equal(first[18:36], first[:18])  # at reset the previous frame is this one
+        held = env.step(np.zeros(4), render=False)[0]["raw"]
+        assert np.abs(held[:7] - first[:7]).max() < 0.01  # a zero action leaves hand and object where they were

@@ -293,10 +293,14 @@ class MetaWorldEnv:
         # MetaWorld draws the object/goal vector from env.np_random at reset when seeded_rand_vec is set; reseeding it
         # here makes every reset independent of earlier episodes (mj_resetData clears the rest of the simulation).
         self._env.seed(seed)
-        raw, _ = self._env.reset()
+        self._env.reset()
         # MetaWorld's reset draws the goal twice and moves the goal site after its last forward pass, so until the first
         # step the marker would be drawn at the discarded goal, not the observed one; recompute positions first.
         mujoco.mj_forward(self._env.model, self._env.data)
+        # and read the observation after it: the one reset returns predates the placement for some tasks (drawer-open,
+        # window-open, window-close: hand and object off by up to 0.2 m); at reset the previous frame is this one
+        raw = self._env._get_obs()
+        raw[18:36] = raw[:18]
         self._steps = 0
         return self._observation(raw)
 
