@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import sampled_preset
+from conftest import sampled_preset, write_synthetic_dataset
 from enfold import Enfold, get_preset
 from enfold.data.stats import Normalizer
 from enfold.envs.metaworld import MetaWorldConfig
@@ -298,6 +298,23 @@ def test_command_line(control, tmp_path, capsys):
     assert "drawer-close-v3" in capsys.readouterr().out
     rerun = parser.parse_args([*argv, "--output", str(tmp_path / "b"), "--seeds-from", str(tmp_path), "--videos", "0"])
     assert rerun.func(rerun) == 0 and EvalResult.load(tmp_path / "b").outcomes() == saved.outcomes()
+
+    # --demonstration-seeds: the initial states a collected dataset's episodes started from, below the eval range
+    dataset = tmp_path / "demos"
+    write_synthetic_dataset(dataset, lengths=(5, 5))
+    fit = [*argv, "--output", str(tmp_path / "c"), "--videos", "0", "--demonstration-seeds", str(dataset)]
+    with pytest.raises(ValueError, match=r"demos: no meta/enfold_collection\.json"):
+        args = parser.parse_args(fit)
+        args.func(args)
+    record = {"episodes": [{"task": "drawer-close-v3", "seed": 30004}, {"task": "reach-v3", "seed": 7}]}
+    (dataset / "meta" / "enfold_collection.json").write_text(json.dumps(record))
+    assert closed_loop.demonstration_seeds(dataset) == {"drawer-close-v3": [30004], "reach-v3": [7]}
+    args = parser.parse_args(fit)
+    assert args.func(args) == 0
+    assert [(r.task, r.seed) for r in EvalResult.load(tmp_path / "c").episodes] == [("drawer-close-v3", 30004)]
+    both = parser.parse_args([*fit, "--seeds-from", str(tmp_path)])
+    with pytest.raises(ValueError, match="pass one"):
+        both.func(both)
 
 
 def test_bad_inputs_are_named(control, tmp_path):

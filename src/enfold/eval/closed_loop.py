@@ -244,6 +244,7 @@ def evaluate(
     episode_timeout_s: float | None = None,
     faults: Sequence[Fault] = (),
     noise_scale: float | None = None,
+    demonstration_seeds: bool = False,
 ) -> EvalResult:
     """Evaluate a control export closed-loop; results.json, results.md and videos go to ``output`` if given.
 
@@ -259,6 +260,8 @@ def evaluate(
     finished episodes and runs only the others; one with another checkpoint or settings is refused. ``faults`` are
     the tests' injected failures (`enfold.eval.pool.Fault`). ``noise_scale`` overrides the export's
     `action_head.noise_scale` (the action flow's initial noise times this; 0: deterministic chunks).
+    ``demonstration_seeds`` allows seeds below the evaluation range: the initial states demonstrations were
+    collected from, to measure how well a policy reproduces its own training episodes (a fit, not a score).
     """
     started = time.perf_counter()
     if noise_scale is not None:
@@ -283,7 +286,7 @@ def evaluate(
             raise ValueError(f"episodes_per_task must be at least 1, got {episodes_per_task}")
         seeds = {task: [seed + i for i in range(episodes_per_task)] for task in tasks}
     low = min(s for task_seeds in seeds.values() for s in task_seeds) if any(seeds.values()) else bench.min_seed
-    if low < bench.min_seed:
+    if low < bench.min_seed and not demonstration_seeds:
         raise ValueError(
             f"evaluation seeds must be >= {bench.min_seed} on {env} (lower seeds are the initial states that "
             f"demonstrations were collected from), got {low}"
@@ -388,18 +391,36 @@ def evaluate(
     return result
 
 
+def demonstration_seeds(dataset: str | Path) -> dict[str, list[int]]:
+    """Task -> the seeds of a collected dataset's demonstrations, in episode order (meta/enfold_collection.json)."""
+    from ..data.lerobot import LeRobotDataset
+
+    record = LeRobotDataset(dataset).extra_meta("enfold_collection.json")
+    if record is None or not record.get("episodes"):
+        raise ValueError(f"{dataset}: no meta/enfold_collection.json with episodes (written by `enfold collect`)")
+    seeds: dict[str, list[int]] = {}
+    for episode in record["episodes"]:
+        seeds.setdefault(episode["task"], []).append(int(episode["seed"]))
+    return seeds
+
+
 # --- the command ------------------------------------------------------------------------------------------------------
 
 
 def _handler(args: argparse.Namespace) -> int:
     seeds = None
+    if args.seeds_from and args.demonstration_seeds:
+        raise ValueError("--seeds-from and --demonstration-seeds each give the episodes' seeds: pass one")
+    source = args.seeds_from or args.demonstration_seeds
+    if args.demonstration_seeds:
+        seeds = demonstration_seeds(args.demonstration_seeds)
     if args.seeds_from:
         seeds = EvalResult.load(args.seeds_from).seeds()
-        if args.tasks:
-            missing = [t for t in args.tasks if t not in seeds]
-            if missing:
-                raise ValueError(f"{args.seeds_from} has no seeds for tasks {missing} (it has {list(seeds)})")
-            seeds = {t: seeds[t] for t in args.tasks}
+    if seeds is not None and args.tasks:
+        missing = [t for t in args.tasks if t not in seeds]
+        if missing:
+            raise ValueError(f"{source} has no seeds for tasks {missing} (it has {list(seeds)})")
+        seeds = {t: seeds[t] for t in args.tasks}
     output = args.output or default_output(args.checkpoint, args.env)
     from ..io import lock_directory
 
@@ -424,6 +445,7 @@ def _evaluate_and_print(args: argparse.Namespace, seeds: Mapping[str, Sequence[i
         seeds=seeds,
         episode_timeout_s=args.episode_timeout,
         noise_scale=args.noise_scale,
+        demonstration_seeds=bool(args.demonstration_seeds),
     )
     for task, s in result.per_task.items():
         rate = "n/a" if s.success_rate is None else f"{100 * s.success_rate:5.1f}%"
@@ -470,6 +492,12 @@ def add_command(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--workers", type=int, default=2, help="rollout processes (0: run in this process)")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="episode seed = this + index within the task")
     parser.add_argument("--seeds-from", help="a results.json whose episode seeds to reuse (same initial states)")
+    parser.add_argument(
+        "--demonstration-seeds",
+        metavar="DATASET",
+        help="evaluate on the initial states this collected dataset's demonstrations started from (how well the "
+        "policy reproduces its training episodes; not a score)",
+    )
     parser.add_argument("--max-steps", type=int, help="episode step limit (default: the benchmark's)")
     parser.add_argument("--output", help="results directory (default: RUN_DIR/eval/ENV)")
     parser.add_argument("--videos", type=int, default=1, help="episodes per task recorded as mp4")
