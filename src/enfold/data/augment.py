@@ -30,13 +30,18 @@ def shift_images(images: torch.Tensor, offsets: torch.Tensor, pad: int) -> torch
     return torch.stack(crops).reshape(images.shape)
 
 
+def _offsets(images: torch.Tensor, pad: int, generator: torch.Generator | None) -> torch.Tensor:
+    """(B, 2) random (dy, dx) in [0, 2 * pad], one per sample of a view."""
+    return torch.randint(0, 2 * pad + 1, (images.shape[0], 2), generator=generator)
+
+
 def random_shift(batch: EnfoldBatch, pad: int, generator: torch.Generator | None = None) -> EnfoldBatch:
     """The batch with every view (and its clip, if the batch carries pixels) shifted by up to `pad` pixels."""
     if pad <= 0:
         return batch
     views, video = {}, None if batch.video is None else {}
     for name, images in batch.views.items():
-        offsets = torch.randint(0, 2 * pad + 1, (images.shape[0], 2), generator=generator)
+        offsets = _offsets(images, pad, generator)
         views[name] = shift_images(images, offsets, pad)
         if video is not None:
             video[name] = shift_images(batch.video[name], offsets, pad)
@@ -47,8 +52,7 @@ def task_shift(batch: EnfoldBatch, pad: int, generator: torch.Generator | None =
     """The batch with `task_views`: each current view shifted by up to `pad` pixels (views and clip unchanged)."""
     if pad <= 0:
         return batch
-    task_views = {}
-    for name, images in batch.views.items():
-        offsets = torch.randint(0, 2 * pad + 1, (images.shape[0], 2), generator=generator)
-        task_views[name] = shift_images(images, offsets, pad)
+    task_views = {
+        name: shift_images(images, _offsets(images, pad, generator), pad) for name, images in batch.views.items()
+    }
     return dataclasses.replace(batch, task_views=task_views)
