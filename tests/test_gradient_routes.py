@@ -52,10 +52,17 @@ def _components(model):
     }
 
 
+HEAD_INPUTS = {"as-preset": {}, "keypoints, no state": {"keypoints": 4, "reads_state": False}}
+
+
+@pytest.mark.parametrize("head_inputs", HEAD_INPUTS)
 @pytest.mark.parametrize("variant", VARIANTS)
-def test_every_parameter_is_trained_by_exactly_its_route(tiny_config, tiny_batch, text_encoder, variant):
+def test_every_parameter_is_trained_by_exactly_its_route(tiny_config, tiny_batch, text_encoder, variant, head_inputs):
     assert set(ROUTES) == set(VARIANTS)
-    config = tiny_config.replace(loss=dataclasses.replace(tiny_config.loss, variant=variant))
+    config = tiny_config.replace(
+        loss=dataclasses.replace(tiny_config.loss, variant=variant),
+        action_head=dataclasses.replace(tiny_config.action_head, **HEAD_INPUTS[head_inputs]),
+    )
     torch.manual_seed(0)
     model = Enfold(config, text_encoder=text_encoder)
     reached: dict[str, set[str]] = {name: set() for name, p in model.named_parameters() if p.requires_grad}

@@ -135,6 +135,59 @@ def test_z_position_codes_each_merged_token_by_its_row_and_column():
         tiny.replace(action_head=dataclasses.replace(tiny.action_head, z_position="learned"))
 
 
+def test_keypoint_readout_finds_where_a_feature_is_and_trains_from_the_action_loss():
+    torch.manual_seed(0)
+    config = ActionHeadConfig(num_layers=1, hidden_size=16, num_heads=2, time_embed_dim=8, action_dim=2, state_dim=3)
+    head = ActionHead(dataclasses.replace(config, keypoints=2), z_dim=4, horizon=5, z_grid=(3, 5))
+    readout = head.keypoints
+    with torch.no_grad():  # keypoint 0 scores feature 0, keypoint 1 feature 1, sharply
+        readout.score.weight.copy_(torch.tensor([[50.0, 0, 0, 0], [0, 50.0, 0, 0]]))
+        readout.score.bias.zero_()
+    z = torch.zeros(2, 15, 4)
+    z[0, 1 * 5 + 4, 0] = 1.0  # sample 0: feature 0 at row 1, column 4
+    z[1, 2 * 5 + 0, 0] = 1.0  # sample 1: at row 2, column 0
+    z[:, 0, 1] = 1.0  # feature 1 at row 0, column 0 in both
+    positions = readout.positions(z)  # (B, K, 2) in [-1, 1]: (row, column)
+    assert torch.allclose(positions[:, 0], torch.tensor([[0.0, 1.0], [1.0, -1.0]]), atol=1e-3)
+    assert torch.allclose(positions[:, 1], torch.tensor([[-1.0, -1.0], [-1.0, -1.0]]), atol=1e-3)
+    state = torch.randn(2, 3)
+    prefix = head._prefix(z, state)
+    assert prefix.shape == (2, 15 + 1 + 1, 16)  # z tokens, the keypoint token, the state token
+    assert torch.allclose(prefix[:, 15], readout.proj(positions.flatten(1)), atol=1e-6)
+    # the token moves when the feature moves, and the action loss reaches the score maps
+    moved = z.clone()
+    moved[0, 1 * 5 + 4, 0], moved[0, 3, 0] = 0.0, 1.0
+    assert not torch.allclose(head._prefix(moved, state)[0, 15], prefix[0, 15])
+    noisy, sigmas = torch.randn(2, 5, 2), torch.tensor([0.5, 0.2])
+    head.velocity(noisy, sigmas, head.context(torch.randn(2, 15, 4), state)).square().mean().backward()
+    assert readout.score.weight.grad.abs().sum() > 0 and readout.proj.weight.grad.abs().sum() > 0
+    assert torch.allclose(
+        head.velocity(noisy, sigmas, head.context(z, state)), head.velocity_uncached(noisy, sigmas, z, state), atol=1e-5
+    )
+    with pytest.raises(ValueError, match="z has 14 tokens, the patch grid 15"):
+        readout.positions(torch.zeros(2, 14, 4))
+    with pytest.raises(ValueError, match="needs z's patch grid"):
+        ActionHead(dataclasses.replace(config, keypoints=2), z_dim=4, horizon=5)
+    with pytest.raises(ValueError, match="keypoints must be >= 0"):
+        tiny = get_preset("tiny")
+        tiny.replace(action_head=dataclasses.replace(tiny.action_head, keypoints=-1))
+
+
+def test_a_head_that_reads_no_state_has_no_state_token():
+    torch.manual_seed(0)
+    config = ActionHeadConfig(num_layers=1, hidden_size=16, num_heads=2, time_embed_dim=8, action_dim=2, state_dim=3)
+    head = ActionHead(dataclasses.replace(config, reads_state=False), z_dim=4, horizon=5)
+    assert head.state_proj is None
+    z, state = torch.randn(2, 6, 4), torch.randn(2, 3)
+    assert head._prefix(z, state).shape == (2, 6, 16)  # the z tokens alone
+    noise = torch.randn(2, 5, 2)
+    chunk = head.sample(z, state, noise=noise)
+    assert torch.equal(head.sample(z, state + 5.0, noise=noise), chunk)  # the state does not matter
+    assert not torch.equal(head.sample(z + 1.0, state, noise=noise), chunk)
+    reading = ActionHead(config, z_dim=4, horizon=5)
+    assert reading._prefix(z, state).shape == (2, 7, 16)
+
+
 def test_sampling_computes_the_context_once_per_chunk():
     head = ActionHead(
         ActionHeadConfig(

@@ -4,6 +4,8 @@ Sequence [z tokens, state token | gamma(t) token, action tokens] with 1D RoPE. W
 block of z's patch tokens is concatenated before the input projection: the same numbers in k^2 fewer tokens.
 With `z_position` "sincos" each z token's row and column on the canvas are added as a fixed sine-cosine code: RoPE
 rotates queries and keys only, so the values the action tokens read carry no position of their own.
+With `keypoints` K > 0 a spatial-softmax readout of z (`KeypointReadout`) adds one prefix token: where K learned
+features are on the canvas, as coordinates.
 The prefix (z, state) attends only to itself, so its keys/values do not depend on t and are computed once per chunk
 (`context`), then reused by every Euler step; training uses the same two calls, so the cached path is the only path
 the model trains and acts with.
@@ -41,6 +43,8 @@ class ActionHead(nn.Module):
             raise ValueError(f"action_head.z_merge {k} does not tile z's patch grid {z_grid}")
         if config.z_position != "none" and z_grid is None:
             raise ValueError(f"action_head.z_position {config.z_position!r} needs z's patch grid (z_grid)")
+        if config.keypoints and z_grid is None:
+            raise ValueError(f"action_head.keypoints {config.keypoints} needs z's patch grid (z_grid)")
         self.config = config
         self.horizon = horizon
         self.z_grid = z_grid
@@ -50,7 +54,11 @@ class ActionHead(nn.Module):
             grid_sincos((z_grid[0] // k, z_grid[1] // k), config.hidden_size) if config.z_position == "sincos" else None
         )
         self.register_buffer("z_position", position, persistent=False)
-        self.state_proj = nn.Linear(config.state_dim * state_history, config.hidden_size)
+        self.keypoints = (
+            KeypointReadout(z_dim, config.keypoints, z_grid, config.hidden_size) if config.keypoints else None
+        )
+        state_width = config.state_dim * state_history
+        self.state_proj = nn.Linear(state_width, config.hidden_size) if config.reads_state else None
         self.time_embed = TimeEmbedding(config.time_embed_dim, config.hidden_size)
         self.action_in = nn.Linear(config.action_dim, config.hidden_size)
         self.blocks = nn.ModuleList(
@@ -64,8 +72,9 @@ class ActionHead(nn.Module):
         return rope_angles(positions, self.config.hidden_size // self.config.num_heads)
 
     def _prefix(self, z: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """[z tokens (merged k x k), state token] projected to the head's width. z: (B, N, z_dim); state: (B, S) with
-        S = state_dim x state_history."""
+        """[z tokens (merged k x k), keypoint token if any, state token unless not `reads_state`] at the head's width.
+        z: (B, N, z_dim); state: (B, S) with S = state_dim x state_history."""
+        keypoint_token = [self.keypoints(z)] if self.keypoints is not None else []
         k = self.config.z_merge
         if k > 1:
             b, _, d = z.shape
@@ -74,7 +83,8 @@ class ActionHead(nn.Module):
         tokens = self.z_proj(z)
         if self.z_position is not None:
             tokens = tokens + self.z_position.to(tokens.dtype)
-        return torch.cat([tokens, self.state_proj(state.to(z.dtype)).unsqueeze(1)], dim=1)
+        state_token = [self.state_proj(state.to(z.dtype)).unsqueeze(1)] if self.state_proj is not None else []
+        return torch.cat([tokens, *keypoint_token, *state_token], dim=1)
 
     def context(self, z: torch.Tensor, state: torch.Tensor) -> Context:
         """Keys/values of the prefix [z tokens, state token] in every block. z: (B, N, z_dim); state: (B, S)."""
@@ -154,6 +164,29 @@ class ActionHead(nn.Module):
         """`sample` without the prefix cache: every Euler step runs the whole sequence (reference and baseline)."""
         noise, sigmas = self._start(z, num_steps, noise, generator)
         return euler_sample(lambda x, s: self.velocity_uncached(x, s, z, state).float(), noise, sigmas)
+
+
+class KeypointReadout(nn.Module):
+    """Spatial softmax over z's patch grid: K score maps (a linear map of each token), each softmax-normalised over
+    the grid, give K expected (row, column) positions in [-1, 1]; their 2K numbers are projected to one token."""
+
+    def __init__(self, z_dim: int, num_keypoints: int, grid: tuple[int, int], hidden_size: int) -> None:
+        super().__init__()
+        self.score = nn.Linear(z_dim, num_keypoints)
+        self.proj = nn.Linear(2 * num_keypoints, hidden_size)
+        rows, cols = torch.meshgrid(torch.linspace(-1, 1, grid[0]), torch.linspace(-1, 1, grid[1]), indexing="ij")
+        self.register_buffer("grid", torch.stack([rows.reshape(-1), cols.reshape(-1)], dim=-1), persistent=False)
+
+    def positions(self, z: torch.Tensor) -> torch.Tensor:
+        """z: (B, N, z_dim) in raster order -> (B, K, 2) expected (row, column) of each keypoint."""
+        if z.shape[1] != self.grid.shape[0]:
+            raise ValueError(f"keypoint readout: z has {z.shape[1]} tokens, the patch grid {self.grid.shape[0]}")
+        weights = self.score(z).float().softmax(dim=1)  # (B, N, K): softmax over positions, in float32
+        return torch.einsum("bnk,nc->bkc", weights, self.grid)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, N, z_dim) -> (B, 1, hidden_size)."""
+        return self.proj(self.positions(z).flatten(1).to(self.proj.weight.dtype)).unsqueeze(1)
 
 
 def grid_sincos(grid: tuple[int, int], dim: int) -> torch.Tensor:

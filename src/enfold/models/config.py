@@ -136,6 +136,15 @@ class ActionHeadConfig:
     # "sincos": a fixed 2D sine-cosine code of each (merged) z token's row and column is added after the projection.
     # RoPE moves only queries and keys, so without it an attended token's value says what is there, never where.
     z_position: str = "none"
+    # K > 0: a spatial-softmax readout (Levine et al. 2016; robomimic, Diffusion Policy): K learned score maps over
+    # z's patch grid, each map's softmax-expected (row, column) on the canvas, enter as one more prefix token. It says
+    # where small things are as numbers, which the token values do not (measured: at step 0 of push the head's chunk
+    # does not move with the puck, std 0.02 across seeds against the expert's 0.56).
+    keypoints: int = 0
+    # False: the head reads no proprioceptive state token, only z. With the hand's position as input a head can fit
+    # a task's few demonstrations by where the hand is and never look at the object (measured on push: the first
+    # chunk is the same for every puck position, on the training seeds too).
+    reads_state: bool = True
 
 
 @dataclass(frozen=True)
@@ -447,6 +456,8 @@ def _validate(config: EnfoldConfig) -> None:
             f"{name}: action_head.z_merge {k} must tile every view's patch grid (each view's size and offset a "
             f"multiple of {p * k} px), so that no merged token spans two views"
         )
+    if config.action_head.keypoints < 0:
+        raise ValueError(f"{name}: action_head.keypoints must be >= 0, got {config.action_head.keypoints}")
     if config.action_head.z_position not in Z_POSITIONS:
         raise ValueError(
             f"{name}: action_head.z_position must be one of {Z_POSITIONS}, got {config.action_head.z_position!r}"
