@@ -87,7 +87,7 @@ class ActionHead(nn.Module):
         return torch.cat([tokens, *keypoint_token, *state_token], dim=1)
 
     def context(self, z: torch.Tensor, state: torch.Tensor) -> Context:
-        """Keys/values of the prefix [z tokens, state token] in every block. z: (B, N, z_dim); state: (B, S)."""
+        """Keys/values of the prefix (`_prefix`) in every block. z: (B, N, z_dim); state: (B, S)."""
         x = self._prefix(z, state)
         cos, sin = self._rope(0, x.shape[1], x.device)
         context = []

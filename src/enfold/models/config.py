@@ -138,12 +138,12 @@ class ActionHeadConfig:
     z_position: str = "none"
     # K > 0: a spatial-softmax readout (Levine et al. 2016; robomimic, Diffusion Policy): K learned score maps over
     # z's patch grid, each map's softmax-expected (row, column) on the canvas, enter as one more prefix token. It says
-    # where small things are as numbers, which the token values do not (measured: at step 0 of push the head's chunk
-    # does not move with the puck, std 0.02 across seeds against the expert's 0.56).
+    # where small things are as numbers, which the token values do not. Measured at the demo's recipe (K 16): no gain
+    # for either policy, and push's first chunk still does not move with the puck (README, "The recipe").
     keypoints: int = 0
     # False: the head reads no proprioceptive state token, only z. With the hand's position as input a head can fit
-    # a task's few demonstrations by where the hand is and never look at the object (measured on push: the first
-    # chunk is the same for every puck position, on the training seeds too).
+    # a task's few demonstrations by where the hand is and never look at the object. Measured at the demo's recipe
+    # over three seeds: no gain for either policy (README, "The recipe").
     reads_state: bool = True
 
 
