@@ -25,7 +25,7 @@ from enfold.policy import ControlPolicy
 def errors(policy: ControlPolicy, dataset: LeRobotDataset, every: int, execute: int) -> dict[str, np.ndarray]:
     """Task -> (N, 4) squared errors and (N, 4) squared demonstration actions, stacked as (2, N, 4)."""
     config = policy.config
-    keys = {view.name: f"observation.images.{view.name}" for view in config.views}
+    keys = {view.name: config.data.image_key(view.name) for view in config.views}
     missing = [key for key in keys.values() if key not in dataset.camera_keys]
     if missing:
         raise SystemExit(f"{dataset.root}: no camera {missing} for the policy's views (cameras {dataset.camera_keys})")

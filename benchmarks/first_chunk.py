@@ -65,9 +65,11 @@ def main() -> None:
         name, sep, directory = spec.partition("=")
         if not sep or not name:
             parser.error(f"--checkpoint takes NAME=DIR, got {spec!r}")
+        recorded = read_env_config(directory)
+        if recorded is None or recorded["benchmark"] != "metaworld-mt10":  # not its training cameras: no figure
+            raise SystemExit(f"{directory}: no MetaWorld env_config.json (an `enfold train` export records one)")
         policy = ControlPolicy.load(directory)
-        env_config = read_env_config(directory)
-        config = MetaWorldConfig.from_dict(env_config["config"]) if env_config else MetaWorldConfig()
+        config = MetaWorldConfig.from_dict(recorded["config"])
         for task in tqdm(args.tasks, desc=name, leave=False):
             with MetaWorldEnv(task, config) as env:
                 predicted, expert = first_chunks(policy, env, seeds, args.execute)
