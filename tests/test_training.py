@@ -63,6 +63,8 @@ def test_resume_equals_an_uninterrupted_run(dataset, tmp_path):
     before: list[int] = []
     resumed = train(_config(dataset, tmp_path / "split", resume=True), before_step=before.append)
     assert resumed.steps == 6 and before == [3, 4, 5]  # the hook runs before each step this invocation takes
+    assert full.windows > 4 and full.passes == pytest.approx(6 / (full.windows // 4))  # 6 batches of 4, drop_last
+    assert resumed.passes == pytest.approx(full.passes)  # the data position survives the resume
     again = train(_config(dataset, tmp_path / "split", resume=True))  # a finished run resumes to nothing to do
     assert again.steps == 6 and again.last == {}
     a, b = _weights(tmp_path / "full", 6), _weights(tmp_path / "split", 6)

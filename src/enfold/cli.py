@@ -172,7 +172,8 @@ def _train(args: argparse.Namespace) -> int:
             for k in ("g2r", "r2g", "action")
         )
         print(
-            f"trained {result.steps} steps in {result.wall_s:.0f} s ({losses}); checkpoint {result.checkpoint}; "
+            f"trained {result.steps} steps in {result.wall_s:.0f} s, {result.passes:.1f} passes over {result.windows} "
+            f"windows ({losses}); checkpoint {result.checkpoint}; "
             f"control export {result.control}"
         )
     return 0

@@ -110,6 +110,8 @@ class TrainResult:
     wall_s: float
     checkpoint: Path | None
     control: Path | None
+    passes: float = 0.0  # labelled windows seen / labelled windows held: a head that generalises needs many (README)
+    windows: int = 0  # labelled windows of the dataset(s)
 
 
 def model_config(cfg: TrainConfig) -> EnfoldConfig:
@@ -267,7 +269,17 @@ def train(cfg: TrainConfig, before_step: Callable[[int], None] | None = None) ->
             control = export_control(run.run_dir, unwrapped, run.normalizer, ema, env_config, state_dict=weights)
     run.accelerator.wait_for_everyone()
     wall = time.perf_counter() - clock["started"]
-    return TrainResult(run.run_dir, state.step, first or {}, last, wall, run.last_checkpoint, control)
+    return TrainResult(
+        run.run_dir, state.step, first or {}, last, wall, run.last_checkpoint, control, passes(run), len(run.windows)
+    )
+
+
+def passes(run: _Run) -> float:
+    """Passes over the labelled windows so far: whole epochs plus the share of the current one."""
+    per_epoch = EpochOrder.batches_per_epoch(
+        len(run.windows), run.accelerator.num_processes, run.per_rank - run.video_per_batch
+    )
+    return run.state.epoch + run.state.batches_in_epoch / per_epoch
 
 
 def train_step(run: _Run, stream: Iterator[EnfoldBatch]) -> dict[str, float]:
