@@ -270,11 +270,11 @@ def train(cfg: TrainConfig, before_step: Callable[[int], None] | None = None) ->
     run.accelerator.wait_for_everyone()
     wall = time.perf_counter() - clock["started"]
     return TrainResult(
-        run.run_dir, state.step, first or {}, last, wall, run.last_checkpoint, control, passes(run), len(run.windows)
+        run.run_dir, state.step, first or {}, last, wall, run.last_checkpoint, control, _passes(run), len(run.windows)
     )
 
 
-def passes(run: _Run) -> float:
+def _passes(run: _Run) -> float:
     """Passes over the labelled windows so far: whole epochs plus the share of the current one."""
     per_epoch = EpochOrder.batches_per_epoch(
         len(run.windows), run.accelerator.num_processes, run.per_rank - run.video_per_batch
