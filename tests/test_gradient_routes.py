@@ -178,3 +178,28 @@ def test_action_only_reads_the_task_views_with_its_encoder(tiny_config, tiny_bat
     bad = {k: v[..., :-1] for k, v in tiny_batch.views.items()}
     with pytest.raises(ValueError, match=r"task_views\["):
         model.compute_losses(dataclasses.replace(tiny_batch, task_views=bad))
+
+
+def test_action_head_stage_reaches_the_head_alone_with_joint_trainings_task_loss(tiny_config, tiny_batch, text_encoder):
+    from enfold import CONTROL
+
+    torch.manual_seed(0)
+    joint = Enfold(tiny_config, text_encoder=text_encoder)
+    torch.manual_seed(0)
+    head_only = Enfold(tiny_config, components=CONTROL, text_encoder=text_encoder)
+    head_only.load_state_dict(joint.state_dict(), strict=False)
+    losses = head_only(tiny_batch, generator=torch.Generator().manual_seed(0), stage="action-head")
+    assert losses.g2r.item() == losses.r2g.item() == 0.0 and losses.total.item() == losses.action.item() > 0
+    losses.total.backward()
+    assert all(p.grad is None for p in head_only.encoder.parameters())  # no graph through U: nothing to decay
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head_only.action_head.parameters())
+    # it is joint training's task loss on the loaded U's z (the same head, the same draws of (t, noise))
+    batch_size = tiny_batch.state.shape[0]
+    with torch.no_grad():
+        text = joint.encode_text(tiny_batch.instruction, batch_size).pooled
+        z = joint.encoder(joint.canvas(tiny_batch.views), text).z
+    state, actions = tiny_batch.state.float(), tiny_batch.actions.float()
+    expected = joint._task_loss(z, state, actions, tiny_batch, torch.Generator().manual_seed(0))
+    assert losses.action.item() == pytest.approx(expected.item(), rel=1e-5)
+    with pytest.raises(ValueError, match="stage must be"):
+        head_only(tiny_batch, stage="head")

@@ -26,7 +26,7 @@ from enfold.data.lerobot import DatasetError
 from enfold.train import checkpoint as checkpoint_module
 from enfold.train.checkpoint import CheckpointError, list_checkpoints
 from enfold.train.metrics import plot_run, read_metrics
-from enfold.train.trainer import NonFiniteLossError, TrainConfig, train
+from enfold.train.trainer import NonFiniteLossError, TrainConfig, model_config, train
 
 
 @pytest.fixture(scope="module")
@@ -142,6 +142,35 @@ def test_generator_warmup_reads_an_action_free_pool_and_resumes(tmp_path):
     assert max(float((a[k] - b[k]).abs().max()) for k in a) <= 1e-6  # the resumed warm-up continues exactly
     with pytest.raises(DatasetError, match=r"needs features \['action'\]"):  # joint training needs the labels
         train(_config(str(pool), tmp_path / "joint", init_from=str(warm.checkpoint)))
+
+
+def test_action_head_stage_trains_a_fresh_head_alone_over_the_joint_runs_frozen_encoder(dataset, tmp_path):
+    joint = train(_config(dataset, tmp_path / "joint", steps=3, save_every=3))
+    encoder = {k: v for k, v in load_file(joint.control / "model.safetensors").items() if k.startswith("encoder.")}
+    head = train(_config(dataset, tmp_path / "head", stage="action-head", init_from=str(joint.control), seed=1))
+    assert head.steps == 6 and head.first["action"] > 0 and head.first["g2r"] == head.first["r2g"] == 0.0
+    exported = load_file(head.control / "model.safetensors")
+    assert {k.split(".")[0] for k in exported} == set(CONTROL)
+    assert all(torch.equal(exported[k], v) for k, v in encoder.items())  # exactly frozen: no step, no weight decay
+    joint_head = load_file(joint.control / "model.safetensors")
+    assert all(not torch.equal(exported[k], joint_head[k]) for k in exported if k.startswith("action_head.blocks"))
+    optimizer = torch.load(tmp_path / "head/checkpoints/step-000006/training_state/optimizer.pt", weights_only=True)
+    fresh = Enfold(model_config(_config(dataset, tmp_path / "x")), components=CONTROL)
+    held = [i for group in optimizer["param_groups"] for i in group["params"]]
+    assert len(held) == len(optimizer["state"]) == len(list(fresh.action_head.parameters()))  # the head's alone
+    split = dict(stage="action-head", init_from=str(joint.control), seed=1)
+    assert train(_config(dataset, tmp_path / "split", **split, stop_after=4)).steps == 4
+    assert train(_config(dataset, tmp_path / "split", **split, resume=True)).steps == 6
+    resumed = load_file(tmp_path / "split/control/model.safetensors")
+    assert max(float((resumed[k] - exported[k]).abs().max()) for k in exported) <= 1e-6
+    with pytest.raises(ValueError, match="--init-from a joint run"):
+        train(_config(dataset, tmp_path / "none", stage="action-head"))
+    with pytest.raises(ValueError, match="runs no generator"):
+        train(_config(dataset, tmp_path / "cache", stage="action-head", init_from=str(joint.control),
+                      latent_cache=str(tmp_path)))  # fmt: skip
+    with pytest.raises(CheckpointError, match="does not match this config"):  # an encoder of another width
+        train(_config(dataset, tmp_path / "other", stage="action-head", init_from=str(joint.control),
+                      overrides=("encoder.hidden_size=48",)))  # fmt: skip
 
 
 def test_existing_run_needs_resume_and_resume_needs_a_checkpoint(dataset, tmp_path):

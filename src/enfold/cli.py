@@ -383,7 +383,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="LeRobot v3.0 dataset(s); several train together under one config, their stats combined",
     )
     train.add_argument("--output", required=True, help="the run directory")
-    train.add_argument("--stage", default="joint", choices=["joint", "generator-warmup"])
+    train.add_argument(
+        "--stage",
+        default="joint",
+        choices=["joint", "generator-warmup", "action-head"],
+        help="joint training; the teacher's video-only warm-up before it; or a fresh action head alone over the "
+        "frozen encoder of a joint run (--init-from), after it",
+    )
     train.add_argument(
         "--variant",
         choices=["multi-level", "single-level", "future-pixels", "action-only", "video-only"],
@@ -404,7 +410,11 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--gradient-checkpointing", action="store_true", default=None)
     train.add_argument("--ema-decay", type=float)
     _add_weights(train, "encoder_weights", "generator_weights", "vae", "text_encoder")
-    train.add_argument("--init-from", help="an Enfold checkpoint to start the generator and VAE from")
+    train.add_argument(
+        "--init-from",
+        help="an Enfold checkpoint: joint training starts its generator and VAE from it, --stage action-head its "
+        "encoder (a checkpoint or a control export)",
+    )
     train.add_argument(
         "--latent-cache", nargs="+", metavar="DIR", help="latent cache directories (enfold cache), one per --dataset"
     )

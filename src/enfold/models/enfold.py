@@ -221,12 +221,16 @@ class Enfold(nn.Module):
 
     # --- training -------------------------------------------------------------------------------------------------
 
-    def forward(
-        self, batch: EnfoldBatch, generator: torch.Generator | None = None, generator_only: bool = False
-    ) -> Losses:
-        """A training step's forward, so that DDP/FSDP wrappers see it: `compute_losses`, or with `generator_only`
-        the teacher's warm-up (`warmup_losses`)."""
-        return self.warmup_losses(batch, generator) if generator_only else self.compute_losses(batch, generator)
+    def forward(self, batch: EnfoldBatch, generator: torch.Generator | None = None, stage: str = "joint") -> Losses:
+        """A training step's forward, so that DDP/FSDP wrappers see it: `compute_losses` (joint training), the
+        teacher's warm-up (`warmup_losses`) or the action head over a still encoder (`head_losses`)."""
+        if stage == "generator-warmup":
+            return self.warmup_losses(batch, generator)
+        if stage == "action-head":
+            return self.head_losses(batch, generator)
+        if stage != "joint":
+            raise ValueError(f"stage must be 'joint', 'generator-warmup' or 'action-head', got {stage!r}")
+        return self.compute_losses(batch, generator)
 
     def warmup_losses(self, batch: EnfoldBatch, generator: torch.Generator | None = None) -> Losses:
         """The teacher's pretraining, before joint training: R2G of the video-only generator, and nothing else runs.
@@ -293,19 +297,43 @@ class Enfold(nn.Module):
             loss_g2r = g2r_loss(prediction, target, cfg.loss.smooth_l1_beta)
 
         # task: flow matching of the action chunk from z (detached unless action-only) and the state
-        # (k = loss.action_samples draws of (t, noise) per window share the window's prefix keys/values)
-        k = cfg.loss.action_samples
-        context = [(_repeat(key, k), _repeat(value, k)) for key, value in self.action_head.context(z_for_task, state)]
-        actions, mask = _repeat(actions, k), _repeat(_action_mask(batch, device), k)
-        action_sigmas = self.action_head.schedule.sample_training_sigmas(batch_size * k, device, generator)
-        action_noise = _randn_like(actions, generator)
-        action_velocity = self.action_head.velocity(
-            add_noise(actions, action_noise, action_sigmas), action_sigmas, context
-        )
-        loss_action = action_loss(action_velocity, velocity_target(actions, action_noise), mask)
+        loss_action = self._task_loss(z_for_task, state, actions, batch, generator)
 
         total = cfg.loss.lambda_g2r * loss_g2r + cfg.loss.lambda_r2g * loss_r2g + cfg.loss.lambda_task * loss_action
         return Losses(total=total, g2r=loss_g2r, r2g=loss_r2g, action=loss_action)
+
+    def head_losses(self, batch: EnfoldBatch, generator: torch.Generator | None = None) -> Losses:
+        """The action-head stage: the task loss alone, read from a still encoder (loaded, frozen, no gradient).
+
+        In joint training the head fits a z that G2R keeps moving; here it fits the z that training settled on."""
+        self._check_batch(batch)
+        batch_size, device = batch.state.shape[0], self.device
+        text = batch.text.to(device) if batch.text is not None else self.encode_text(batch.instruction, batch_size)
+        state, actions = batch.state.to(device).float(), batch.actions.to(device).float()
+        task_views = batch.views if batch.task_views is None else batch.task_views
+        with torch.no_grad():  # sg(z): nothing but the head trains in this stage
+            z = self.encoder(self.canvas(task_views), text.pooled).z
+        loss_action = self._task_loss(z, state, actions, batch, generator)
+        zero = loss_action.new_zeros(())
+        return Losses(total=self.config.loss.lambda_task * loss_action, g2r=zero, r2g=zero, action=loss_action)
+
+    def _task_loss(
+        self,
+        z: torch.Tensor,
+        state: torch.Tensor,
+        actions: torch.Tensor,
+        batch: EnfoldBatch,
+        generator: torch.Generator | None,
+    ) -> torch.Tensor:
+        """Flow matching of the action chunk from z and the state (k = loss.action_samples draws of (t, noise) per
+        window share the window's prefix keys/values)."""
+        k, batch_size, device = self.config.loss.action_samples, state.shape[0], state.device
+        context = [(_repeat(key, k), _repeat(value, k)) for key, value in self.action_head.context(z, state)]
+        actions, mask = _repeat(actions, k), _repeat(_action_mask(batch, device), k)
+        sigmas = self.action_head.schedule.sample_training_sigmas(batch_size * k, device, generator)
+        noise = _randn_like(actions, generator)
+        velocity = self.action_head.velocity(add_noise(actions, noise, sigmas), sigmas, context)
+        return action_loss(velocity, velocity_target(actions, noise), mask)
 
     def _teacher_forced(
         self,

@@ -47,7 +47,7 @@ from .checkpoint import (
 )
 from .metrics import LOSS_KEYS, MetricsLogger
 
-STAGES = ("joint", "generator-warmup")
+STAGES = ("joint", "generator-warmup", "action-head")
 
 
 class NonFiniteLossError(RuntimeError):
@@ -60,7 +60,8 @@ class TrainConfig:
     output: str
     preset: str | None = None  # a named preset (default "tiny"), or
     config: str | None = None  # a config file (`enfold config init`), not both
-    stage: str = "joint"  # or "generator-warmup": the generator alone, video-only, before joint training
+    stage: str = "joint"  # or "generator-warmup": the generator alone, video-only, before joint training; or
+    # "action-head": a fresh action head alone over the frozen encoder of an earlier run (--init-from), after it
     steps: int | None = None  # default: the preset's
     batch_size: int | None = None  # global batch (all processes x accumulation); default: the preset's
     grad_accum: int = 1
@@ -82,7 +83,8 @@ class TrainConfig:
     encoder_weights: str | None = None  # a DINOv3ViTModel directory (transformers) for the encoder
     generator_weights: str | None = None  # a CosmosTransformer3DModel directory (diffusers; or a pipeline's)
     text_encoder: str | None = None  # a transformers or sentence-transformers text model directory
-    init_from: str | None = None  # load the generator (and VAE) from an Enfold checkpoint, e.g. the warm-up's
+    init_from: str | None = None  # an Enfold checkpoint: joint training starts its generator (and VAE) from it
+    # (e.g. the warm-up's); the action-head stage its encoder (a joint run's checkpoint or control export)
     latent_cache: str | tuple[str, ...] | None = None  # one per dataset, in the same order
     text_cache: str | None = None
     frame_cache: str | None = None
@@ -99,6 +101,11 @@ class TrainConfig:
     def generator_warmup(self) -> bool:
         """The generator warm-up: the generator alone, video-only; nothing reads a state or an action."""
         return self.stage == "generator-warmup"
+
+    @property
+    def head_only(self) -> bool:
+        """The action-head stage: the task loss alone over an encoder loaded from `init_from` and frozen."""
+        return self.stage == "action-head"
 
 
 @dataclass
@@ -298,7 +305,7 @@ def train_step(run: _Run, stream: Iterator[EnfoldBatch]) -> dict[str, float]:
             noise = _step_generator(cfg.seed, state.step, micro, accelerator.process_index)
             batch = random_shift(batch, run.config.training.random_shift, noise)
             batch = task_shift(batch, run.config.training.task_shift, noise)
-            losses = run.ddp_model(batch, generator=noise, generator_only=cfg.generator_warmup)
+            losses = run.ddp_model(batch, generator=noise, stage=cfg.stage)
             _stop_if_not_finite(run, losses)
             accelerator.backward(losses.total / cfg.grad_accum)
         for key in sums:
@@ -322,6 +329,8 @@ def _prepare(cfg: TrainConfig) -> _Run:
     """Check the arguments and the dataset, build the model, data, optimizer and schedule; restore a resumed run."""
     if cfg.stage not in STAGES:
         raise ValueError(f"stage must be one of {STAGES}, got {cfg.stage!r}")
+    if cfg.head_only:
+        _check_head_stage(cfg)
     accelerator = _accelerator(cfg)
     rank, world = accelerator.process_index, accelerator.num_processes
     run_dir = Path(cfg.output)
@@ -367,9 +376,12 @@ def _prepare(cfg: TrainConfig) -> _Run:
     text_encoder = None
     if cfg.text_cache:
         text_encoder = build_text_encoder(config.text, accelerator.device, cache_dir=cfg.text_cache)
+    components = CONTROL if cfg.head_only else None  # the action-head stage builds no generator, VAE or F
     with torch.device(accelerator.device):
-        model = Enfold(config, text_encoder=text_encoder)
-    if cfg.init_from:
+        model = Enfold(config, components=components, text_encoder=text_encoder)
+    if cfg.init_from and cfg.head_only:
+        _init_encoder_from(model, Path(cfg.init_from))
+    elif cfg.init_from:
         _init_generator_from(model, Path(cfg.init_from))
     if cfg.gradient_checkpointing:
         model.enable_gradient_checkpointing()
@@ -390,9 +402,11 @@ def _prepare(cfg: TrainConfig) -> _Run:
     if EpochOrder.batches_per_epoch(len(windows), world, per_rank - video_per_batch) == 0:
         where = " + ".join(map(str, roots))
         raise DatasetError(f"{where}: {len(windows)} windows cannot fill one batch of {global_batch}")
-    if cfg.generator_warmup:  # the generator alone trains; nothing else runs (DDP sees no idle weights)
+    # a stage trains one part alone; nothing else runs a backward (DDP sees no idle weights, no weight decay)
+    trained_alone = "generator" if cfg.generator_warmup else "action_head" if cfg.head_only else None
+    if trained_alone:
         for name, module in model.named_children():
-            module.requires_grad_(name == "generator")
+            module.requires_grad_(name == trained_alone)
     if cfg.distributed == "fsdp":
         from . import fsdp
 
@@ -433,6 +447,8 @@ def _prepare(cfg: TrainConfig) -> _Run:
         if saved_ema is not None:
             ema = fsdp.like(ema, saved_ema) if cfg.distributed == "fsdp" else saved_ema
     model.train()
+    if cfg.head_only:
+        model.encoder.eval()  # frozen: z is the same function of the views at every step
     if cfg.distributed == "fsdp":
         ddp_model = model  # sharded in place; accelerate wraps neither the model nor the optimizer
     else:
@@ -603,8 +619,23 @@ def dataset_roots(cfg: TrainConfig) -> tuple[str, ...]:
     return roots
 
 
-def _init_generator_from(model: Enfold, checkpoint: Path) -> None:
-    """Start the generator (and the VAE) from an earlier run, e.g. the video-only warm-up."""
+def _check_head_stage(cfg: TrainConfig) -> None:
+    """The action-head stage reads labelled windows through a loaded encoder: no generator, no video."""
+    if not cfg.init_from:
+        raise ValueError(
+            "--stage action-head trains a head over a trained encoder: --init-from a joint run's checkpoint "
+            "(RUN/checkpoints/step-N) or control export (RUN/control)"
+        )
+    if cfg.latent_cache or cfg.video_datasets:
+        raise ValueError(
+            "--stage action-head runs no generator: --latent-cache and --video-dataset do not apply (drop them)"
+        )
+    if cfg.encoder_weights:
+        raise ValueError("--stage action-head loads its encoder from --init-from; drop --encoder-weights")
+
+
+def _checkpoint_weights(checkpoint: Path, parts: tuple[str, ...]) -> dict[str, torch.Tensor]:
+    """The tensors of `parts` (top-level components) in an Enfold checkpoint's weights, format checked."""
     from safetensors.torch import load_file
 
     path = checkpoint / WEIGHTS_NAME
@@ -614,7 +645,27 @@ def _init_generator_from(model: Enfold, checkpoint: Path) -> None:
         check_checkpoint_format(path)
     except ValueError as err:
         raise CheckpointError(f"--init-from: {err}") from err
-    weights = {k: v for k, v in load_file(path).items() if k.split(".")[0] in ("generator", "vae")}
+    return {k: v for k, v in load_file(path).items() if k.split(".")[0] in parts}
+
+
+def _init_encoder_from(model: Enfold, checkpoint: Path) -> None:
+    """The action-head stage's encoder: every encoder tensor of an earlier run, shapes and names exactly."""
+    weights = _checkpoint_weights(checkpoint, ("encoder",))
+    wanted = {k: v.shape for k, v in model.state_dict().items() if k.startswith("encoder.")}
+    absent = sorted(set(wanted) - set(weights))
+    unexpected = sorted(set(weights) - set(wanted))
+    reshaped = sorted(k for k in set(wanted) & set(weights) if weights[k].shape != wanted[k])
+    if absent or unexpected or reshaped:
+        raise CheckpointError(
+            f"--init-from {checkpoint}: its encoder does not match this config's (missing {absent[:3]}, unexpected "
+            f"{unexpected[:3]}, other shapes {reshaped[:3]}); give the stage the run's preset, --set and --variant"
+        )
+    model.load_state_dict(weights, strict=False)
+
+
+def _init_generator_from(model: Enfold, checkpoint: Path) -> None:
+    """Start the generator (and the VAE) from an earlier run, e.g. the video-only warm-up."""
+    weights = _checkpoint_weights(checkpoint, ("generator", "vae"))
     wanted = [k for k in model.state_dict() if k.split(".")[0] in ("generator", "vae")]
     # a video-only warm-up has no z projection: R2G trains it from its initialisation, as after a pretrained Cosmos
     absent = [k for k in wanted if k not in weights and not k.startswith("generator.z_proj.")]
