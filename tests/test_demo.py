@@ -6,6 +6,8 @@ import json
 import os
 
 import pytest
+import torch
+from safetensors.torch import load_file
 
 from enfold.bench.machine import CpuTimes
 from enfold.demo import BUDGETS, RUNS, STAGE_LOG, _threads_back_after, _train, resolve_budget, run_demo
@@ -24,6 +26,7 @@ def test_every_stage_ran_and_report_is_complete(demo):
     output, report, messages = demo
     stages = json.loads((output / STAGE_LOG).read_text())
     expected = {"collect", "pool", "vae", "cache", "pool cache", "warmup", *RUNS, *(f"eval {r}" for r in RUNS)}
+    expected |= {f"{r} head" for r in RUNS}  # a fresh head over each policy's frozen encoder, the one evaluated
     assert expected | {"imagine"} <= set(stages)
     # Enfold's generator started from the warmed-up teacher (the warm-up's weights, then joint training's)
     run_config = json.loads((output / "enfold" / "run_config.json").read_text())
@@ -38,7 +41,7 @@ def test_every_stage_ran_and_report_is_complete(demo):
     assert all(not e["reused"] and e["seconds"] > 0 for e in stages.values())
     # action-only trained and was evaluated in its own process beside the VAE, caches and Enfold; not counted twice
     lane = [name for name, e in stages.items() if e.get("alongside")]
-    assert lane == ["action-only", "eval action-only"], stages
+    assert lane == ["action-only", "action-only head", "eval action-only"], stages
     assert "[action-only] done in" in (output / "lane.log").read_text()
     in_total = sum(e["seconds"] for n, e in stages.items() if n not in lane and n != "report")
     assert f"| **total** | **{in_total:.0f}** |" in report.read_text()
@@ -52,7 +55,11 @@ def test_every_stage_ran_and_report_is_complete(demo):
         results = json.loads((output / "eval" / run / "results.json").read_text())
         assert results["overall"]["episodes"] == len(BUDGETS["smoke"].tasks) * BUDGETS["smoke"].episodes_per_task
         assert (output / "plots" / f"{run}-losses.png").stat().st_size > 1000
-        assert (output / run / "control" / "model.safetensors").is_file()
+        joint = load_file(output / run / "control" / "model.safetensors")
+        head = load_file(output / f"{run}-head" / "control" / "model.safetensors")
+        assert all(torch.equal(head[k], v) for k, v in joint.items() if k.startswith("encoder."))
+        assert not all(torch.equal(head[k], v) for k, v in joint.items() if k.startswith("action_head."))
+        assert results["settings"]["checkpoint"] == str(output / f"{run}-head" / "control")
     for task in BUDGETS["smoke"].tasks:
         assert f"| {task} |" in text
     assert "4 flow draws (t, noise) per window in the action loss" in text  # the tiny preset's, from the export

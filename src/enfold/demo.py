@@ -66,6 +66,7 @@ class DemoBudget:
     warmup_steps: int = 100
     ema_decay: float | None = None  # EMA of the control weights (encoder + action head), exported for evaluation
     warmup_steps_generator: int = 0  # the teacher's pretraining before joint training (0: the teacher starts fresh)
+    head_steps: int = 0  # then a fresh action head over each policy's frozen encoder (--stage action-head), evaluated
     episodes_per_task: int = 10
     max_episode_steps: int = 300
     replan_steps: int | None = None  # actions executed per chunk (None: the preset's)
@@ -79,6 +80,7 @@ class DemoBudget:
             self,
             name=f"{self.name}x{factor:g}",
             train_steps=max(1, round(self.train_steps * factor)),
+            head_steps=round(self.head_steps * factor),
             vae_image_steps=max(1, round(self.vae_image_steps * factor)),
             episodes_per_task=max(1, round(self.episodes_per_task * factor)),
         )
@@ -92,6 +94,7 @@ BUDGETS: dict[str, DemoBudget] = {
         action_noise=0.2,  # noisy demonstrations, the teacher's pool and warm-up run too, so that the chain is tested
         pool_demos_per_task=1,
         warmup_steps_generator=2,
+        head_steps=2,
         vae_image_steps=4,
         vae_batch_size=4,
         vae_eval_clips=2,
@@ -303,6 +306,15 @@ def _run_demo(output: Path, plan: DemoBudget, seed: int, progress: bool, say: Ca
 def _train_stage(log: _StageLog, output: Path, run: str, plan: DemoBudget, seed: int, say: Callable, **kw) -> None:
     run_dir = output / run
     log.run(run, lambda: _finished(run_dir, plan.train_steps), lambda: _train(run_dir, run, plan, seed, **kw), say)
+    if plan.head_steps:
+        head = _policy(output, run, plan)
+        work = lambda: _train_head(head, run, plan, seed, **kw)  # noqa: E731
+        log.run(f"{run} head", lambda: _finished(head, plan.head_steps), work, say)
+
+
+def _policy(output: Path, run: str, plan: DemoBudget) -> Path:
+    """The run whose control export is the policy evaluated: the action-head stage's where the budget has one."""
+    return output / f"{run}-head" if plan.head_steps else output / run
 
 
 def _evaluate_stage(
@@ -315,7 +327,8 @@ def _evaluate_stage(
     workers: int | None = None,  # None: the budget's
 ) -> None:
     result = output / "eval" / run / "results.json"
-    work = lambda: _evaluate(output / run / "control", output / "eval" / run, plan, progress, workers=workers)  # noqa: E731
+    control = _policy(output, run, plan) / "control"
+    work = lambda: _evaluate(control, output / "eval" / run, plan, progress, workers=workers)  # noqa: E731
     log.run(f"eval {run}", result.is_file, work, say)
 
 
@@ -508,6 +521,39 @@ def _train(
         )
 
 
+def _train_head(
+    head_dir: Path,
+    run: str,
+    plan: DemoBudget,
+    seed: int,
+    progress: bool = True,
+    before_step: Callable[[int], None] | None = None,
+) -> None:
+    """A fresh action head alone over the frozen encoder of `run`'s export: the head fits a z that has settled
+    (in joint training G2R moves z under the head; README, "The recipe")."""
+    from .io import lock_directory
+    from .train.trainer import train
+
+    output = head_dir.parent
+    with lock_directory(head_dir):
+        train(
+            _train_config(
+                output,
+                head_dir,
+                "data",
+                plan.head_steps,
+                plan,
+                seed,
+                stage="action-head",
+                init_from=str(output / run / "control"),
+                variant="multi-level" if run == "enfold" else run,
+                ema_decay=plan.ema_decay,
+                progress=progress,
+            ),
+            before_step=before_step,
+        )
+
+
 def _evaluate(
     control: Path, results: Path, plan: DemoBudget, progress: bool, videos: int = 1, workers: int | None = None
 ) -> None:
@@ -568,8 +614,9 @@ def write_report(output: str | Path) -> Path:
     results = {run: json.loads((output / "eval" / run / "results.json").read_text()) for run in RUNS}
     imagination = json.loads((output / "imagination" / "imagination.json").read_text())
     plots = {}
-    for run in RUNS:
-        plots[run] = Path(plot_run(output / run, output / "plots" / f"{run}-losses.png")).relative_to(output)
+    for run in (*RUNS, *(f"{r}-head" for r in RUNS)):
+        if (output / run / "metrics.jsonl").is_file():  # the head stages where the budget has them
+            plots[run] = Path(plot_run(output / run, output / "plots" / f"{run}-losses.png")).relative_to(output)
 
     lines = ["# enfold demo report", ""]
     budget = settings["budget"]
@@ -579,6 +626,11 @@ def write_report(output: str | Path) -> Path:
         pool = budget.get("pool_demos_per_task", 0)
         source = f"a pool of {pool} more videos per task" if pool else "the demonstrations' video"
         teacher = f"the teacher (generator) is warmed up for {budget['warmup_steps_generator']} steps on {source}"
+    if budget.get("head_steps"):
+        teacher += (
+            f"; then a fresh action head trains {budget['head_steps']} steps over each policy's frozen encoder, and "
+            "those heads are the policies evaluated"
+        )
     lines += [
         f"Budget `{budget['name']}`, seed {settings['seed']}: {budget['demos_per_task']} demonstrations per task, "
         f"{budget['train_steps']} training steps of batch {budget['batch_size']} (lr {budget['learning_rate']:g}, "
@@ -615,8 +667,8 @@ def write_report(output: str | Path) -> Path:
             "",
         ]
     lines += ["## Training losses", ""]
-    for run in RUNS:
-        lines += [f"**{run}**", "", f"![{run} losses]({plots[run]})", ""]
+    for run, plot in plots.items():
+        lines += [f"**{run}**", "", f"![{run} losses]({plot})", ""]
     lines += ["## Imagined futures (rows: real clip, VAE reconstruction, imagined from the current frame)", ""]
     strip = os.path.relpath(Path(imagination["strip"]).resolve(), output.resolve())
     lines += [f"![imagined vs real]({strip})", ""]
