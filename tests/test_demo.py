@@ -55,11 +55,12 @@ def test_every_stage_ran_and_report_is_complete(demo):
         results = json.loads((output / "eval" / run / "results.json").read_text())
         assert results["overall"]["episodes"] == len(BUDGETS["smoke"].tasks) * BUDGETS["smoke"].episodes_per_task
         assert (output / "plots" / f"{run}-losses.png").stat().st_size > 1000
+        assert (output / "plots" / f"{run}-head-losses.png").stat().st_size > 1000
         joint = load_file(output / run / "control" / "model.safetensors")
-        head = load_file(output / f"{run}-head" / "control" / "model.safetensors")
+        head = load_file(output / run / "head" / "control" / "model.safetensors")
         assert all(torch.equal(head[k], v) for k, v in joint.items() if k.startswith("encoder."))
         assert not all(torch.equal(head[k], v) for k, v in joint.items() if k.startswith("action_head."))
-        assert results["settings"]["checkpoint"] == str(output / f"{run}-head" / "control")
+        assert results["settings"]["checkpoint"] == str(output / run / "head" / "control")
     for task in BUDGETS["smoke"].tasks:
         assert f"| {task} |" in text
     assert "4 flow draws (t, noise) per window in the action loss" in text  # the tiny preset's, from the export

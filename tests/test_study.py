@@ -132,6 +132,9 @@ def test_study_trains_runs_side_by_side(tmp_path):
         entry = stages[f"train {name} seed 0"]
         assert entry["alongside"] == "2 runs side by side" and entry["seconds"] > 0 and not entry["reused"]
         assert (out / "runs" / f"{name}-seed0" / "control" / "norm_stats.json").is_file()
+        head = out / "runs" / f"{name}-seed0" / "head" / "control"  # the budget's action-head stage, evaluated
+        evaluated = json.loads((out / "eval" / f"{name}-seed0" / "results.json").read_text())["settings"]
+        assert evaluated["checkpoint"] == str(head) and (head / "norm_stats.json").is_file()
         assert not any(f"[train {name} seed 0] reused" in line for line in said)
         assert f"| {name} |" in report
     # the two runs overlap: the report's total counts the pool's wall time once, not each run's

@@ -307,14 +307,15 @@ def _train_stage(log: _StageLog, output: Path, run: str, plan: DemoBudget, seed:
     run_dir = output / run
     log.run(run, lambda: _finished(run_dir, plan.train_steps), lambda: _train(run_dir, run, plan, seed, **kw), say)
     if plan.head_steps:
-        head = _policy(output, run, plan)
-        work = lambda: _train_head(head, run, plan, seed, **kw)  # noqa: E731
+        head, variant = policy_dir(run_dir, plan), "multi-level" if run == "enfold" else run
+        work = lambda: train_head(output, head, variant, plan, seed, **kw)  # noqa: E731
         log.run(f"{run} head", lambda: _finished(head, plan.head_steps), work, say)
 
 
-def _policy(output: Path, run: str, plan: DemoBudget) -> Path:
-    """The run whose control export is the policy evaluated: the action-head stage's where the budget has one."""
-    return output / f"{run}-head" if plan.head_steps else output / run
+def policy_dir(run_dir: Path, plan: DemoBudget) -> Path:
+    """The run whose control export is the policy evaluated: RUN/head, the action-head stage's, where the budget
+    has one; else RUN itself."""
+    return run_dir / "head" if plan.head_steps else run_dir
 
 
 def _evaluate_stage(
@@ -327,7 +328,7 @@ def _evaluate_stage(
     workers: int | None = None,  # None: the budget's
 ) -> None:
     result = output / "eval" / run / "results.json"
-    control = _policy(output, run, plan) / "control"
+    control = policy_dir(output / run, plan) / "control"
     work = lambda: _evaluate(control, output / "eval" / run, plan, progress, workers=workers)  # noqa: E731
     log.run(f"eval {run}", result.is_file, work, say)
 
@@ -521,20 +522,21 @@ def _train(
         )
 
 
-def _train_head(
+def train_head(
+    output: Path,
     head_dir: Path,
-    run: str,
+    variant: str,
     plan: DemoBudget,
     seed: int,
     progress: bool = True,
     before_step: Callable[[int], None] | None = None,
+    overrides: tuple[str, ...] = (),
 ) -> None:
-    """A fresh action head alone over the frozen encoder of `run`'s export: the head fits a z that has settled
-    (in joint training G2R moves z under the head; README, "The recipe")."""
+    """A fresh action head alone over the frozen encoder of the run's export (head_dir's parent): the head fits a z
+    that has settled (in joint training G2R moves z under the head; README, "The recipe")."""
     from .io import lock_directory
     from .train.trainer import train
 
-    output = head_dir.parent
     with lock_directory(head_dir):
         train(
             _train_config(
@@ -545,10 +547,11 @@ def _train_head(
                 plan,
                 seed,
                 stage="action-head",
-                init_from=str(output / run / "control"),
-                variant="multi-level" if run == "enfold" else run,
+                init_from=str(head_dir.parent / "control"),
+                variant=variant,
                 ema_decay=plan.ema_decay,
                 progress=progress,
+                overrides=overrides,
             ),
             before_step=before_step,
         )
@@ -614,9 +617,10 @@ def write_report(output: str | Path) -> Path:
     results = {run: json.loads((output / "eval" / run / "results.json").read_text()) for run in RUNS}
     imagination = json.loads((output / "imagination" / "imagination.json").read_text())
     plots = {}
-    for run in (*RUNS, *(f"{r}-head" for r in RUNS)):
+    for run in (*RUNS, *(f"{r}/head" for r in RUNS)):
         if (output / run / "metrics.jsonl").is_file():  # the head stages where the budget has them
-            plots[run] = Path(plot_run(output / run, output / "plots" / f"{run}-losses.png")).relative_to(output)
+            name = run.replace("/", "-")
+            plots[name] = Path(plot_run(output / run, output / "plots" / f"{name}-losses.png")).relative_to(output)
 
     lines = ["# enfold demo report", ""]
     budget = settings["budget"]

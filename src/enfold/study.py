@@ -35,11 +35,13 @@ from .demo import (
     _StageLog,
     _train_config,
     _train_vae,
+    policy_dir,
     resolve_budget,
     stage_seconds,
     steal_cell,
     steal_summary,
     stolen,
+    train_head,
 )
 
 KINDS = ("ablation", "recipe", "scarce-labels")
@@ -217,7 +219,7 @@ def _run_study(output: Path, plan: StudyPlan, progress: bool, say: Callable[[str
             continue
         log.run(
             stage,
-            lambda r=run_dir: _finished(r, budget.train_steps),
+            lambda r=run_dir, w=run: _trained(r, w, budget),
             lambda r=run_dir, w=run, s=seed: _train(output, r, w, plan, s),
             say,
         )
@@ -228,7 +230,9 @@ def _run_study(output: Path, plan: StudyPlan, progress: bool, say: Callable[[str
             log.run(
                 f"eval {name} seed {seed}",
                 result.is_file,
-                lambda r=run_dir: _evaluate(r / "control", output / "eval" / r.name, plan.budget, progress, videos=0),
+                lambda r=run_dir: _evaluate(
+                    policy_dir(r, budget) / "control", output / "eval" / r.name, budget, progress, videos=0
+                ),
                 say,
             )
     if plan.kind == "ablation":
@@ -260,7 +264,7 @@ def _train_side_by_side(
     Returns the stage names it trained."""
     import multiprocessing
 
-    todo = longest_first([run for run in runs if not _finished(run[1], plan.budget.train_steps)])
+    todo = longest_first([run for run in runs if not _trained(run[1], run[2], plan.budget)])
     if not todo:
         return set()
     lanes = min(parallel, len(todo))  # what runs together: the log says so, not the flag
@@ -340,7 +344,20 @@ def _train(output: Path, run_dir: Path, run: StudyRun, plan: StudyPlan, seed: in
         **video,
     )
     with lock_directory(run_dir):  # one writer per run directory, as `enfold train` holds it
-        train(config)
+        if not _finished(run_dir, budget.train_steps):
+            train(config)
+    if _has_head_stage(run, budget):  # the demo's action-head stage, over this run's frozen encoder
+        train_head(output, policy_dir(run_dir, budget), run.variant, budget, seed, progress, overrides=run.overrides)
+
+
+def _has_head_stage(run: StudyRun, budget: DemoBudget) -> bool:
+    return bool(budget.head_steps) and run.variant != "video-only"  # video-only has no policy to evaluate
+
+
+def _trained(run_dir: Path, run: StudyRun, budget: DemoBudget) -> bool:
+    """The run's joint training is finished, and its action-head stage where the budget has one."""
+    head = not _has_head_stage(run, budget) or _finished(policy_dir(run_dir, budget), budget.head_steps)
+    return head and _finished(run_dir, budget.train_steps)
 
 
 def mixed_batch_size(labelled: int, video_ratio: float) -> int:
