@@ -168,6 +168,9 @@ def test_action_head_stage_trains_a_fresh_head_alone_over_the_joint_runs_frozen_
     with pytest.raises(ValueError, match="runs no generator"):
         train(_config(dataset, tmp_path / "cache", stage="action-head", init_from=str(joint.control),
                       latent_cache=str(tmp_path)))  # fmt: skip
+    with pytest.raises(CheckpointError, match="trained variant 'multi-level', this one is 'action-only'"):
+        train(_config(dataset, tmp_path / "ao", stage="action-head", init_from=str(joint.control),
+                      variant="action-only"))  # fmt: skip
     with pytest.raises(CheckpointError, match="does not match this config"):  # an encoder of another width
         train(_config(dataset, tmp_path / "other", stage="action-head", init_from=str(joint.control),
                       overrides=("encoder.hidden_size=48",)))  # fmt: skip

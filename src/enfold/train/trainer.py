@@ -651,6 +651,14 @@ def _checkpoint_weights(checkpoint: Path, parts: tuple[str, ...]) -> dict[str, t
 def _init_encoder_from(model: Enfold, checkpoint: Path) -> None:
     """The action-head stage's encoder: every encoder tensor of an earlier run, shapes and names exactly."""
     weights = _checkpoint_weights(checkpoint, ("encoder",))
+    saved = checkpoint / "config.json"
+    if saved.is_file():  # name the likeliest mismatch first: the objective decides the encoder's parts
+        variant = EnfoldConfig.load(saved).loss.variant
+        if variant != model.config.loss.variant:
+            raise CheckpointError(
+                f"--init-from {checkpoint}: that run trained variant {variant!r}, this one is "
+                f"{model.config.loss.variant!r}; pass --variant {variant}"
+            )
     wanted = {k: v.shape for k, v in model.state_dict().items() if k.startswith("encoder.")}
     absent = sorted(set(wanted) - set(weights))
     unexpected = sorted(set(weights) - set(wanted))
