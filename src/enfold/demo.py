@@ -307,9 +307,14 @@ def _train_stage(log: _StageLog, output: Path, run: str, plan: DemoBudget, seed:
     run_dir = output / run
     log.run(run, lambda: _finished(run_dir, plan.train_steps), lambda: _train(run_dir, run, plan, seed, **kw), say)
     if plan.head_steps:
-        head, variant = policy_dir(run_dir, plan), "multi-level" if run == "enfold" else run
-        work = lambda: train_head(output, head, variant, plan, seed, **kw)  # noqa: E731
+        head = policy_dir(run_dir, plan)
+        work = lambda: train_head(output, head, _variant(run), plan, seed, **kw)  # noqa: E731
         log.run(f"{run} head", lambda: _finished(head, plan.head_steps), work, say)
+
+
+def _variant(run: str) -> str:
+    """The objective a demo run trains: Enfold is the multi-level variant, action-only its own."""
+    return "multi-level" if run == "enfold" else run
 
 
 def policy_dir(run_dir: Path, plan: DemoBudget) -> Path:
@@ -512,7 +517,7 @@ def _train(
                 plan.train_steps,
                 plan,
                 seed,
-                variant="multi-level" if variant == "enfold" else variant,
+                variant=_variant(variant),
                 ema_decay=plan.ema_decay,
                 latent_cache=str(output / "cache" / "latents") if generator else None,
                 init_from=init_from,
