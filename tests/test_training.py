@@ -176,6 +176,20 @@ def test_action_head_stage_trains_a_fresh_head_alone_over_the_joint_runs_frozen_
                       overrides=("encoder.hidden_size=48",)))  # fmt: skip
 
 
+def test_action_head_stage_can_continue_the_joint_runs_own_head(dataset, tmp_path):
+    joint = train(_config(dataset, tmp_path / "joint", steps=3, save_every=3))
+    saved = load_file(joint.control / "model.safetensors")
+    still = dict(stage="action-head", init_from=str(joint.control), learning_rate=1e-12, seed=1)  # a step moves ~lr
+    continued = load_file(train(_config(dataset, tmp_path / "on", **still, continue_head=True)).control
+                          / "model.safetensors")  # fmt: skip
+    fresh = load_file(train(_config(dataset, tmp_path / "fresh", **still)).control / "model.safetensors")
+    head = [k for k in saved if k.startswith("action_head.")]
+    assert max(float((continued[k] - saved[k]).abs().max()) for k in head) < 1e-8  # it started from the run's head
+    assert min(float((fresh[k] - saved[k]).abs().max()) for k in head if k.startswith("action_head.blocks")) > 1e-4
+    with pytest.raises(ValueError, match="--continue-head belongs to --stage action-head"):
+        train(_config(dataset, tmp_path / "joint2", continue_head=True))
+
+
 def test_existing_run_needs_resume_and_resume_needs_a_checkpoint(dataset, tmp_path):
     train(_config(dataset, tmp_path / "run", steps=3))
     with pytest.raises(FileExistsError, match="pass --resume"):
@@ -441,3 +455,13 @@ def test_fsdp_resumes_its_checkpoint_to_the_uninterrupted_run(dataset, fsdp_run,
         )
         <= 1e-6
     )
+
+
+def test_action_head_stage_in_two_fsdp_processes_keeps_the_encoder_exactly(dataset, fsdp_run, tmp_path):
+    head_run = tmp_path / "head"
+    _torchrun_train(dataset, head_run, "--stage", "action-head", "--init-from", str(fsdp_run / "control"))
+    joint, head = (load_file(r / "control/model.safetensors") for r in (fsdp_run, head_run))
+    assert {k.split(".")[0] for k in head} == set(CONTROL)
+    encoder = [k for k in head if k.startswith("encoder.")]
+    assert encoder and all(torch.equal(head[k], joint[k]) for k in encoder)  # sharded, EMA'd, and still not moved
+    assert all(not torch.equal(head[k], joint[k]) for k in head if k.startswith("action_head.blocks"))

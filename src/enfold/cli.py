@@ -416,6 +416,12 @@ def build_parser() -> argparse.ArgumentParser:
         "encoder (a checkpoint or a control export)",
     )
     train.add_argument(
+        "--continue-head",
+        action="store_true",
+        default=None,
+        help="--stage action-head: start from the --init-from run's own action head instead of a fresh one",
+    )
+    train.add_argument(
         "--latent-cache", nargs="+", metavar="DIR", help="latent cache directories (enfold cache), one per --dataset"
     )
     train.add_argument("--text-cache", help="a directory for instruction embeddings")

@@ -85,6 +85,7 @@ class TrainConfig:
     text_encoder: str | None = None  # a transformers or sentence-transformers text model directory
     init_from: str | None = None  # an Enfold checkpoint: joint training starts its generator (and VAE) from it
     # (e.g. the warm-up's); the action-head stage its encoder (a joint run's checkpoint or control export)
+    continue_head: bool = False  # the action-head stage starts from the run's own head instead of a fresh one
     latent_cache: str | tuple[str, ...] | None = None  # one per dataset, in the same order
     text_cache: str | None = None
     frame_cache: str | None = None
@@ -331,6 +332,7 @@ def _prepare(cfg: TrainConfig) -> _Run:
         raise ValueError(f"stage must be one of {STAGES}, got {cfg.stage!r}")
     if cfg.head_only:
         _check_head_stage(cfg)
+    _check_continue_head(cfg)
     accelerator = _accelerator(cfg)
     rank, world = accelerator.process_index, accelerator.num_processes
     run_dir = Path(cfg.output)
@@ -380,7 +382,7 @@ def _prepare(cfg: TrainConfig) -> _Run:
     with torch.device(accelerator.device):
         model = Enfold(config, components=components, text_encoder=text_encoder)
     if cfg.init_from and cfg.head_only:
-        _init_encoder_from(model, Path(cfg.init_from))
+        _init_encoder_from(model, Path(cfg.init_from), with_head=cfg.continue_head)
     elif cfg.init_from:
         _init_generator_from(model, Path(cfg.init_from))
     if cfg.gradient_checkpointing:
@@ -634,6 +636,11 @@ def _check_head_stage(cfg: TrainConfig) -> None:
         raise ValueError("--stage action-head loads its encoder from --init-from; drop --encoder-weights")
 
 
+def _check_continue_head(cfg: TrainConfig) -> None:
+    if cfg.continue_head and not cfg.head_only:
+        raise ValueError("--continue-head belongs to --stage action-head (it names the head that stage starts from)")
+
+
 def _checkpoint_weights(checkpoint: Path, parts: tuple[str, ...]) -> dict[str, torch.Tensor]:
     """The tensors of `parts` (top-level components) in an Enfold checkpoint's weights, format checked."""
     from safetensors.torch import load_file
@@ -648,9 +655,10 @@ def _checkpoint_weights(checkpoint: Path, parts: tuple[str, ...]) -> dict[str, t
     return {k: v for k, v in load_file(path).items() if k.split(".")[0] in parts}
 
 
-def _init_encoder_from(model: Enfold, checkpoint: Path) -> None:
-    """The action-head stage's encoder: every encoder tensor of an earlier run, shapes and names exactly."""
-    weights = _checkpoint_weights(checkpoint, ("encoder",))
+def _init_encoder_from(model: Enfold, checkpoint: Path, with_head: bool = False) -> None:
+    """The action-head stage's encoder (and, `with_head`, its head): every tensor of an earlier run, exactly."""
+    parts = ("encoder", "action_head") if with_head else ("encoder",)
+    weights = _checkpoint_weights(checkpoint, parts)
     saved = checkpoint / "config.json"
     if saved.is_file():  # name the likeliest mismatch first: the objective decides the encoder's parts
         variant = EnfoldConfig.load(saved).loss.variant
@@ -659,14 +667,15 @@ def _init_encoder_from(model: Enfold, checkpoint: Path) -> None:
                 f"--init-from {checkpoint}: that run trained variant {variant!r}, this one is "
                 f"{model.config.loss.variant!r}; pass --variant {variant}"
             )
-    wanted = {k: v.shape for k, v in model.state_dict().items() if k.startswith("encoder.")}
+    wanted = {k: v.shape for k, v in model.state_dict().items() if k.split(".")[0] in parts}
     absent = sorted(set(wanted) - set(weights))
     unexpected = sorted(set(weights) - set(wanted))
     reshaped = sorted(k for k in set(wanted) & set(weights) if weights[k].shape != wanted[k])
     if absent or unexpected or reshaped:
         raise CheckpointError(
-            f"--init-from {checkpoint}: its encoder does not match this config's (missing {absent[:3]}, unexpected "
-            f"{unexpected[:3]}, other shapes {reshaped[:3]}); give the stage the run's preset, --set and --variant"
+            f"--init-from {checkpoint}: its {' or '.join(parts)} does not match this config's (missing {absent[:3]}, "
+            f"unexpected {unexpected[:3]}, other shapes {reshaped[:3]}); give the stage the run's preset, --set and "
+            "--variant"
         )
     model.load_state_dict(weights, strict=False)
 
