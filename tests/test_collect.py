@@ -66,6 +66,12 @@ def test_collect_writes_a_lerobot_dataset_of_expert_demos(tmp_path, capsys):
     for view in ("scene", "gripper"):
         decoded = ds.camera_frames(f"observation.images.{view}", 0, [0])[0].astype(int)
         assert np.abs(decoded - rendered[view]).max() <= 2  # only RGB<->YUV rounding (crf 30 4:2:0: up to ~180)
+    held = tmp_path / "held"  # each action held for 2 simulator steps: a 40 Hz dataset, the repeat recorded
+    assert main(["collect", "--output", str(held), "--tasks", "reach-v3", "--demos-per-task", "1", "--workers", "1",
+                 "--resolution", "48", "64", "--action-repeat", "2"]) == 0  # fmt: skip
+    assert LeRobotDataset(held).fps == 40
+    assert json.loads((held / "meta/enfold_collection.json").read_text())["env_config"]["action_repeat"] == 2
+    assert sidecar["env_config"]["action_repeat"] == 1
     assert main(["collect", "--output", str(tmp_path / "other"), "--tasks", "not-a-task"]) == 2
     assert "unknown MetaWorld tasks ['not-a-task']" in capsys.readouterr().err
     assert main(["collect", "--output", str(out), "--tasks", "reach-v3"]) == 2  # refuses to overwrite

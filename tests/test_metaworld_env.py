@@ -315,6 +315,25 @@ def test_step_without_rendering_keeps_the_simulation():
         np.testing.assert_array_equal(rendered_after_skips["views"][view], full[-1]["views"][view])
 
 
+def test_action_repeat_holds_each_action_for_k_simulator_steps():
+    actions = [np.array([0.5, -0.2, 0.1, 1.0], np.float32), np.array([-0.3, 0.4, 0.0, -1.0], np.float32)]
+    with MetaWorldEnv("reach-v3", MetaWorldConfig(image_size=(16, 16), action_repeat=2, max_episode_steps=2)) as env:
+        assert env.fps == 40
+        env.reset(seed=5)
+        held = [env.step(a) for a in actions]
+        assert held[-1][3]  # truncated after 2 policy steps (4 simulator steps)
+    with MetaWorldEnv("reach-v3", MetaWorldConfig(image_size=(16, 16))) as env:
+        assert env.fps == 80
+        env.reset(seed=5)
+        single = [env.step(a) for a in actions for _ in range(2)]
+    for k, step in enumerate(held):
+        np.testing.assert_array_equal(step[0]["raw"], single[2 * k + 1][0]["raw"])
+        np.testing.assert_array_equal(step[0]["views"]["scene"], single[2 * k + 1][0]["views"]["scene"])
+        assert step[1] == pytest.approx(single[2 * k][1] + single[2 * k + 1][1])  # the held steps' rewards summed
+    with pytest.raises(ValueError, match="action_repeat must be a positive int"):
+        MetaWorldConfig(action_repeat=0)
+
+
 def test_every_metaworld_task_has_an_instruction_and_an_expert():
     from enfold.envs.metaworld import ALL_TASKS, EXPERTS
 

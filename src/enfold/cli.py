@@ -139,7 +139,15 @@ def _collect(args: argparse.Namespace) -> int:
             vcodec=args.vcodec,
             actions=not args.no_actions,
             **_given(
-                args, "crf", "pix_fmt", "render_scale", "action_noise", "scene_lookat", "side_fovy", "side_lookat"
+                args,
+                "crf",
+                "pix_fmt",
+                "render_scale",
+                "action_repeat",
+                "action_noise",
+                "scene_lookat",
+                "side_fovy",
+                "side_lookat",
             ),
             **({} if args.scene_fovy is None else {"scene_fovy": args.scene_fovy or None}),
         )
@@ -364,6 +372,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--side-lookat", nargs=3, type=float, metavar=("X", "Y", "Z"), help="turn the side camera to face this point"
     )
     collect.add_argument("--render-scale", type=int, help="render k times larger and box-filter down (default 1)")
+    collect.add_argument(
+        "--action-repeat",
+        type=int,
+        help="hold each action for k simulator steps (default 1: 80 Hz); evaluation repeats as the data did",
+    )
     collect.add_argument(
         "--action-noise",
         type=float,

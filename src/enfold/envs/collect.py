@@ -72,14 +72,15 @@ def collect_metaworld(
     side_fovy: float | None = None,
     side_lookat: tuple[float, float, float] | None = None,
     render_scale: int = 1,
+    action_repeat: int = 1,
     actions: bool = True,
     action_noise: float = 0.0,
 ) -> CollectionReport:
     """``crf``/``pix_fmt`` default to lossless H.264: evaluation feeds the policy raw renders, so training frames
     that keep the 1-3 pixel targets are the same images (LeRobot's crf 30 4:2:0 loses them at 64x64); the files stay
-    small (~0.1 MB per demonstration). The cameras' settings (``scene_fovy``, ``scene_lookat``, ``side_*``) and
-    ``render_scale`` go to `MetaWorldConfig` and are recorded in meta/enfold_collection.json, from which training
-    copies them to the control export for evaluation.
+    small (~0.1 MB per demonstration). The cameras' settings (``scene_fovy``, ``scene_lookat``, ``side_*``),
+    ``render_scale`` and ``action_repeat`` (the dataset's rate is then 80 / k fps) go to `MetaWorldConfig` and are
+    recorded in meta/enfold_collection.json, from which training copies them to the control export for evaluation.
     ``actions=False`` leaves the action feature out: a pool of action-free video (`enfold train --video-dataset`).
     ``action_noise`` > 0 perturbs the executed hand motion while recording the expert's action (`rollout_expert`);
     a noisy demonstration that fails is dropped and replaced like any other."""
@@ -105,6 +106,7 @@ def collect_metaworld(
         side_fovy=side_fovy,
         side_lookat=None if side_lookat is None else tuple(side_lookat),
         render_scale=render_scale,
+        action_repeat=action_repeat,
     )
     features = {
         **{f"observation.images.{view}": {"dtype": "video", "shape": [height, width, 3]} for view in views},

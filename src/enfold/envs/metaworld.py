@@ -152,6 +152,9 @@ class MetaWorldConfig:
     side_fovy: float | None = None
     side_lookat: tuple[float, float, float] | None = None
     render_scale: int = 1
+    # Each action held for k simulator steps (DrQ-v2's MetaWorld setting is 2): the control rate is 80 / k Hz, and
+    # max_episode_steps, horizons and strides count the policy's steps, not the simulator's.
+    action_repeat: int = 1
 
     def __post_init__(self) -> None:
         unknown = [view for view in self.views if view not in VIEW_NAMES]
@@ -171,6 +174,8 @@ class MetaWorldConfig:
                 raise ValueError(f"{view}_lookat must be a world point (x, y, z) in metres or None, got {lookat}")
         if not isinstance(self.render_scale, int) or self.render_scale < 1:
             raise ValueError(f"render_scale must be a positive int, got {self.render_scale}")
+        if not isinstance(self.action_repeat, int) or self.action_repeat < 1:
+            raise ValueError(f"action_repeat must be a positive int, got {self.action_repeat}")
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> MetaWorldConfig:
@@ -252,7 +257,7 @@ class MetaWorldEnv:
         self.task = task
         self.instruction = ALL_TASKS[task]
         self.config = config or MetaWorldConfig()
-        self._env = _make_seedable_env(task, self.config.max_episode_steps)
+        self._env = _make_seedable_env(task, self.config.max_episode_steps * self.config.action_repeat)
         self.action_space: Box = self._env.action_space
         self._cameras = {view: self.config.camera(view) for view in self.config.views}
         self._camera_ids = {view: _camera_id(self._env.model, camera) for view, camera in self._cameras.items()}
@@ -275,8 +280,8 @@ class MetaWorldEnv:
 
     @property
     def fps(self) -> int:
-        """Control rate: one action per simulator frame_skip (MetaWorld: 80 Hz)."""
-        return round(1.0 / self._env.dt)
+        """Control rate: one action per simulator frame_skip (MetaWorld: 80 Hz), over the action repeat."""
+        return round(1.0 / (self._env.dt * self.config.action_repeat))
 
     @property
     def model(self) -> mujoco.MjModel:
@@ -314,9 +319,12 @@ class MetaWorldEnv:
         action = np.asarray(action, dtype=np.float32)
         if action.shape != (ACTION_DIM,) or not np.all(np.isfinite(action)):
             raise ValueError(f"action must be {ACTION_DIM} finite values, got {action}")
-        raw, reward, terminated, _, info = self._env.step(action)
+        reward, success = 0.0, False
+        for _ in range(self.config.action_repeat):  # the action held; success at any of its simulator steps counts
+            raw, step_reward, terminated, _, info = self._env.step(action)
+            reward, success = reward + float(step_reward), success or bool(info["success"])
         self._steps += 1
-        info = {**info, "success": bool(info["success"])}
+        info = {**info, "success": success}
         truncated = self._steps >= self.config.max_episode_steps
         return self._observation(raw, render), float(reward), bool(terminated), truncated, info
 
