@@ -404,12 +404,19 @@ def test_evaluation_renders_what_the_training_data_showed(control, tmp_path):
         json.dumps(
             {
                 "benchmark": "metaworld-mt10",
-                "config": {"scene_fovy": None, "scene_lookat": [0, 0.7, 0.1], "render_scale": 2, "views": ["x"]},
+                "config": {
+                    "scene_fovy": None,
+                    "scene_lookat": [0, 0.7, 0.1],
+                    "render_scale": 2,
+                    "views": ["x"],
+                    "action_repeat": 2,
+                },
             }
         )
     )
     settings = closed_loop._benchmark("metaworld-mt10", config, recorded, 50, None).factory.settings
     assert settings["scene_fovy"] is None and settings["render_scale"] == 2  # as collected
+    assert settings["action_repeat"] == 2 and bench.factory.settings["action_repeat"] == 1  # each action held as then
     assert tuple(settings["scene_lookat"]) == (0, 0.7, 0.1)
     assert settings["views"] == ["scene", "gripper"] and settings["max_episode_steps"] == 50  # this run's own
     (recorded / "env_config.json").write_text("{not json")
