@@ -179,13 +179,13 @@ def test_action_head_stage_trains_a_fresh_head_alone_over_the_joint_runs_frozen_
 def test_action_head_stage_can_continue_the_joint_runs_own_head(dataset, tmp_path):
     joint = train(_config(dataset, tmp_path / "joint", steps=3, save_every=3))
     saved = load_file(joint.control / "model.safetensors")
-    still = dict(stage="action-head", init_from=str(joint.control), learning_rate=1e-12, seed=1)  # a step moves ~lr
+    still = dict(stage="action-head", init_from=str(joint.control), learning_rate=0.0, seed=1)  # nothing moves
     continued = load_file(train(_config(dataset, tmp_path / "on", **still, continue_head=True)).control
                           / "model.safetensors")  # fmt: skip
     fresh = load_file(train(_config(dataset, tmp_path / "fresh", **still)).control / "model.safetensors")
     head = [k for k in saved if k.startswith("action_head.")]
-    assert max(float((continued[k] - saved[k]).abs().max()) for k in head) < 1e-8  # it started from the run's head
-    assert min(float((fresh[k] - saved[k]).abs().max()) for k in head if k.startswith("action_head.blocks")) > 1e-4
+    assert all(torch.equal(continued[k], saved[k]) for k in head)  # it started from the run's head
+    assert all(not torch.equal(fresh[k], saved[k]) for k in head if k.startswith("action_head.blocks"))
     with pytest.raises(ValueError, match="--continue-head belongs to --stage action-head"):
         train(_config(dataset, tmp_path / "joint2", continue_head=True))
 
@@ -266,6 +266,10 @@ def test_dataset_errors_before_any_model_is_built(dataset, tmp_path, capsys):
     with pytest.raises(DatasetError, match="cannot fill one batch of 4"):
         train(_config(str(small), tmp_path / "r2"))
     assert main(["train", "--dataset", str(tmp_path / "missing"), "--output", str(tmp_path / "r3")]) == 2
+    for bad, message in (({"steps": 0}, "--steps must be positive, got 0"), ({"batch_size": -4}, "--batch-size"),
+                         ({"learning_rate": -1e-3}, "--learning-rate must be >= 0")):  # fmt: skip
+        with pytest.raises(ValueError, match=message):  # not the preset's value in silence
+            train(_config(dataset, tmp_path / "r4", **bad))
 
 
 def test_two_process_ddp_on_cpu(dataset, tmp_path):

@@ -343,6 +343,7 @@ def _prepare(cfg: TrainConfig) -> _Run:
         )
     if cfg.resume and not checkpoints:
         raise CheckpointError(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
+    _check_schedule(cfg)
     config = model_config(cfg)
     training = config.training
     total_steps = cfg.steps or training.steps
@@ -416,7 +417,7 @@ def _prepare(cfg: TrainConfig) -> _Run:
     parameters = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(
         parameters,
-        lr=cfg.learning_rate or training.learning_rate,
+        lr=cfg.learning_rate if cfg.learning_rate is not None else training.learning_rate,
         weight_decay=cfg.weight_decay if cfg.weight_decay is not None else training.weight_decay,
     )
     from transformers import get_cosine_schedule_with_warmup
@@ -634,6 +635,18 @@ def _check_head_stage(cfg: TrainConfig) -> None:
         )
     if cfg.encoder_weights:
         raise ValueError("--stage action-head loads its encoder from --init-from; drop --encoder-weights")
+
+
+def _check_schedule(cfg: TrainConfig) -> None:
+    """A given step count or batch must be positive and a rate not negative (0 is a rate: nothing moves)."""
+    for name in ("steps", "batch_size"):
+        value = getattr(cfg, name)
+        if value is not None and value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {value}")
+    for name in ("learning_rate", "weight_decay"):
+        value = getattr(cfg, name)
+        if value is not None and not value >= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
 
 
 def _check_continue_head(cfg: TrainConfig) -> None:
