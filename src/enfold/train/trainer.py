@@ -328,11 +328,7 @@ def train_step(run: _Run, stream: Iterator[EnfoldBatch]) -> dict[str, float]:
 
 def _prepare(cfg: TrainConfig) -> _Run:
     """Check the arguments and the dataset, build the model, data, optimizer and schedule; restore a resumed run."""
-    if cfg.stage not in STAGES:
-        raise ValueError(f"stage must be one of {STAGES}, got {cfg.stage!r}")
-    if cfg.head_only:
-        _check_head_stage(cfg)
-    _check_continue_head(cfg)
+    _check_arguments(cfg)
     accelerator = _accelerator(cfg)
     rank, world = accelerator.process_index, accelerator.num_processes
     run_dir = Path(cfg.output)
@@ -343,7 +339,6 @@ def _prepare(cfg: TrainConfig) -> _Run:
         )
     if cfg.resume and not checkpoints:
         raise CheckpointError(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
-    _check_schedule(cfg)
     config = model_config(cfg)
     training = config.training
     total_steps = cfg.steps or training.steps
@@ -383,7 +378,7 @@ def _prepare(cfg: TrainConfig) -> _Run:
     with torch.device(accelerator.device):
         model = Enfold(config, components=components, text_encoder=text_encoder)
     if cfg.init_from and cfg.head_only:
-        _init_encoder_from(model, Path(cfg.init_from), with_head=cfg.continue_head)
+        _init_head_stage_from(model, Path(cfg.init_from), with_head=cfg.continue_head)
     elif cfg.init_from:
         _init_generator_from(model, Path(cfg.init_from))
     if cfg.gradient_checkpointing:
@@ -637,8 +632,15 @@ def _check_head_stage(cfg: TrainConfig) -> None:
         raise ValueError("--stage action-head loads its encoder from --init-from; drop --encoder-weights")
 
 
-def _check_schedule(cfg: TrainConfig) -> None:
-    """A given step count or batch must be positive and a rate not negative (0 is a rate: nothing moves)."""
+def _check_arguments(cfg: TrainConfig) -> None:
+    """Before anything is built or read: the stage and its flags; a given step count or batch positive, a rate not
+    negative (0 is a rate: nothing moves)."""
+    if cfg.stage not in STAGES:
+        raise ValueError(f"stage must be one of {STAGES}, got {cfg.stage!r}")
+    if cfg.head_only:
+        _check_head_stage(cfg)
+    elif cfg.continue_head:
+        raise ValueError("--continue-head belongs to --stage action-head (it names the head that stage starts from)")
     for name in ("steps", "batch_size"):
         value = getattr(cfg, name)
         if value is not None and value < 1:
@@ -647,11 +649,6 @@ def _check_schedule(cfg: TrainConfig) -> None:
         value = getattr(cfg, name)
         if value is not None and not value >= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {value}")
-
-
-def _check_continue_head(cfg: TrainConfig) -> None:
-    if cfg.continue_head and not cfg.head_only:
-        raise ValueError("--continue-head belongs to --stage action-head (it names the head that stage starts from)")
 
 
 def _checkpoint_weights(checkpoint: Path, parts: tuple[str, ...]) -> dict[str, torch.Tensor]:
@@ -668,7 +665,7 @@ def _checkpoint_weights(checkpoint: Path, parts: tuple[str, ...]) -> dict[str, t
     return {k: v for k, v in load_file(path).items() if k.split(".")[0] in parts}
 
 
-def _init_encoder_from(model: Enfold, checkpoint: Path, with_head: bool = False) -> None:
+def _init_head_stage_from(model: Enfold, checkpoint: Path, with_head: bool = False) -> None:
     """The action-head stage's encoder (and, `with_head`, its head): every tensor of an earlier run, exactly."""
     parts = ("encoder", "action_head") if with_head else ("encoder",)
     weights = _checkpoint_weights(checkpoint, parts)
