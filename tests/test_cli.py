@@ -44,3 +44,16 @@ def test_console_script():
     assert script, "the `enfold` console script is not installed next to this interpreter"
     out = subprocess.run([script, "info", "--preset", "tiny"], capture_output=True, text=True, check=True).stdout
     assert "preset tiny" in out and "text encoder (frozen)" in out and "22,713,216" in out
+
+
+def test_demo_and_study_take_a_head_stage_from_the_command_line(monkeypatch, tmp_path):
+    import enfold.demo
+    import enfold.study
+
+    seen = {}
+    monkeypatch.setattr(enfold.demo, "run_demo", lambda output, budget, seed, head_steps: seen.update(demo=head_steps))
+    monkeypatch.setattr(enfold.study, "run_study", lambda output, plan, parallel: seen.update(study=plan.budget))
+    assert main(["demo", "--output", str(tmp_path / "d"), "--head-steps", "700"]) == 0
+    assert main(["study", "--study", "recipe", "--output", str(tmp_path / "s"), "--head-steps", "900"]) == 0
+    assert seen["demo"] == 700
+    assert (seen["study"].head_steps, seen["study"].name) == (900, "default+head900")

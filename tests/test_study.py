@@ -42,6 +42,12 @@ def test_study_plans():
     assert scarce.evaluated() == ("enfold+video", "enfold", "frozen-encoder", "action-only")
     one = study_plan("scarce-labels", seeds=2, labelled_per_task=3, video_per_task=40, video_ratio=0.75)
     assert (one.labelled_per_task, one.video_per_task, one.video_ratio, one.seeds) == (3, 40, 0.75, 2)
+    headed = study_plan("scarce-labels", head_steps=1500)  # a fresh action head over each run's frozen encoder
+    assert (headed.budget.head_steps, headed.budget.name, headed.labelled_per_task) == (1500, "default+head1500", 1)
+    assert study_plan("recipe", head_steps=0).budget == study_plan("recipe").budget  # the default has none
+    assert study_plan("recipe", "smoke", head_steps=0).budget.head_steps == 0  # smoke's own turned off
+    with pytest.raises(ValueError, match="head_steps must be at least 0, got -1"):
+        study_plan("recipe", head_steps=-1)
     with pytest.raises(ValueError, match="study must be one of"):
         study_plan("nope")
     with pytest.raises(ValueError, match="labelled_per_task belong to the scarce-labels study"):

@@ -221,6 +221,7 @@ def _study(args: argparse.Namespace) -> int:
         labelled_per_task=args.labelled_per_task,
         video_per_task=args.videos_per_task,
         video_ratio=args.video_ratio,
+        head_steps=args.head_steps,
     )
     run_study(args.output, plan, parallel=args.parallel)
     return 0
@@ -229,7 +230,7 @@ def _study(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
-    run_demo(args.output, args.budget, seed=args.seed)
+    run_demo(args.output, args.budget, seed=args.seed, head_steps=args.head_steps)
     return 0
 
 
@@ -238,6 +239,15 @@ def _plot_run(args: argparse.Namespace) -> int:
 
     print(plot_run(args.run_dir, args.output))
     return 0
+
+
+def _add_head_steps(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--head-steps",
+        type=int,
+        help="then train a fresh action head this many steps over each policy's frozen encoder and evaluate that "
+        "(the budget's own by default: none but smoke's; 0 turns it off)",
+    )
 
 
 def _add_set(parser: argparse.ArgumentParser) -> None:
@@ -500,6 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--budget", default="default", help="smoke, default (~20 min on 2 cores), long (~2 h), or a factor of default"
     )
     demo.add_argument("--seed", type=int, default=0)
+    _add_head_steps(demo)
     demo.set_defaults(func=_demo)
 
     study = sub.add_parser(
@@ -509,6 +520,7 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--output", default="runs/study", help="the study directory (finished stages are reused)")
     study.add_argument("--budget", default="default", help="smoke, default, long, or a factor of default (as the demo)")
     study.add_argument("--seeds", type=int, help="training seeds per run (default 3; smoke 2)")
+    _add_head_steps(study)
     study.add_argument(
         "--parallel", type=int, default=1, help="training runs side by side, one torch thread each (2 on 2 cores)"
     )

@@ -139,6 +139,16 @@ def resolve_budget(budget: str | float | DemoBudget) -> DemoBudget:
     return BUDGETS["default"].scaled(factor)
 
 
+def with_head_stage(plan: DemoBudget, head_steps: int | None) -> DemoBudget:
+    """`plan` with a fresh action head trained `head_steps` steps over each policy's frozen encoder (0: none; None:
+    the budget's own). The name says so, so a run with another head stage is not taken for this one."""
+    if head_steps is None or head_steps == plan.head_steps:
+        return plan
+    if head_steps < 0:
+        raise ValueError(f"head_steps must be at least 0, got {head_steps}")
+    return dataclasses.replace(plan, name=f"{plan.name}+head{head_steps}", head_steps=head_steps)
+
+
 def stage_seconds(entry: dict[str, Any]) -> str:
     """A stage's wall time for a report table; a stage another process finished (a copied run) has none."""
     return f"{entry['seconds']:.0f}" if "seconds" in entry else "not timed (another process)"
@@ -215,11 +225,13 @@ def run_demo(
     seed: int = 0,
     progress: bool = True,
     say: Callable[[str], None] = print,
+    head_steps: int | None = None,
 ) -> Path:
-    """Run (or finish) every stage under `output`; returns the path of report.md."""
+    """Run (or finish) every stage under `output`; returns the path of report.md. `head_steps` adds (or, at 0,
+    removes) the action-head stage over each policy's frozen encoder."""
     from .io import lock_directory
 
-    plan = resolve_budget(budget)
+    plan = with_head_stage(resolve_budget(budget), head_steps)
     output = Path(output)
     with lock_directory(output):  # one demo per output (a second is refused at once, naming the first)
         return _run_demo(output, plan, seed, progress, say)

@@ -42,6 +42,7 @@ from .demo import (
     steal_summary,
     stolen,
     train_head,
+    with_head_stage,
 )
 
 KINDS = ("ablation", "recipe", "scarce-labels")
@@ -111,6 +112,7 @@ def study_plan(
     labelled_per_task: int | None = None,
     video_per_task: int | None = None,
     video_ratio: float | None = None,
+    head_steps: int | None = None,
 ) -> StudyPlan:
     """The plan of `enfold study --study KIND --budget B [--seeds N]` (smoke: 2 seeds, minutes, for tests).
 
@@ -129,7 +131,7 @@ def study_plan(
             raise ValueError(f"{key} must be at least 1, got {given[key]}")
     if "video_ratio" in given and not 0 < given["video_ratio"] < 1:
         raise ValueError(f"video_ratio must be in (0, 1), got {given['video_ratio']}")
-    plan = resolve_budget(budget)
+    plan = with_head_stage(resolve_budget(budget), head_steps)
     smoke = plan.name == "smoke"
     if smoke:  # a study trains and evaluates many runs: one task keeps the smoke study to a minute or two
         plan = dataclasses.replace(plan, tasks=plan.tasks[:1])
@@ -457,7 +459,13 @@ def write_study_report(output: str | Path) -> Path:
             else ""
         )
         + f", {budget.train_steps} training steps of {budget.batch_size} labelled windows per run, "
-        f"{plan.seeds} training seeds, "
+        + (
+            f"then a fresh action head {budget.head_steps} steps over each run's frozen encoder (the heads are what "
+            "is evaluated), "
+            if budget.head_steps
+            else ""
+        )
+        + f"{plan.seeds} training seeds, "
         f"{budget.episodes_per_task} evaluation episodes per task ({len(keys)} in all), the same episodes for every "
         "run. Intervals: 95%, bootstrap over training seeds and episodes (paired where a difference is shown).",
         "",
