@@ -45,7 +45,8 @@ def test_study_plans():
     headed = study_plan("scarce-labels", head_steps=1500)  # a fresh action head over each run's frozen encoder
     assert (headed.budget.head_steps, headed.budget.name, headed.labelled_per_task) == (1500, "default+head1500", 1)
     assert study_plan("recipe", head_steps=0).budget == study_plan("recipe").budget  # the default has none
-    assert study_plan("recipe", "smoke", head_steps=0).budget.head_steps == 0  # smoke's own turned off
+    unheaded = study_plan("recipe", "smoke", head_steps=0)  # smoke's own stage turned off, still a smoke study
+    assert (unheaded.budget.head_steps, len(unheaded.budget.tasks), unheaded.seeds) == (0, 1, 2)
     with pytest.raises(ValueError, match="head_steps must be at least 0, got -1"):
         study_plan("recipe", head_steps=-1)
     with pytest.raises(ValueError, match="study must be one of"):

@@ -131,8 +131,9 @@ def study_plan(
             raise ValueError(f"{key} must be at least 1, got {given[key]}")
     if "video_ratio" in given and not 0 < given["video_ratio"] < 1:
         raise ValueError(f"video_ratio must be in (0, 1), got {given['video_ratio']}")
-    plan = with_head_stage(resolve_budget(budget), head_steps)
+    plan = resolve_budget(budget)
     smoke = plan.name == "smoke"
+    plan = with_head_stage(plan, head_steps)
     if smoke:  # a study trains and evaluates many runs: one task keeps the smoke study to a minute or two
         plan = dataclasses.replace(plan, tasks=plan.tasks[:1])
     if seeds is None:
