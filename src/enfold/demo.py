@@ -142,10 +142,10 @@ def resolve_budget(budget: str | float | DemoBudget) -> DemoBudget:
 def with_head_stage(plan: DemoBudget, head_steps: int | None) -> DemoBudget:
     """`plan` with a fresh action head trained `head_steps` steps over each policy's frozen encoder (0: none; None:
     the budget's own). The name says so, so a run with another head stage is not taken for this one."""
+    if head_steps is not None and head_steps < 0:
+        raise ValueError(f"head_steps must be at least 0, got {head_steps}")
     if head_steps is None or head_steps == plan.head_steps:
         return plan
-    if head_steps < 0:
-        raise ValueError(f"head_steps must be at least 0, got {head_steps}")
     return dataclasses.replace(plan, name=f"{plan.name}+head{head_steps}", head_steps=head_steps)
 
 

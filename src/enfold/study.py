@@ -461,8 +461,8 @@ def write_study_report(output: str | Path) -> Path:
         )
         + f", {budget.train_steps} training steps of {budget.batch_size} labelled windows per run, "
         + (
-            f"then a fresh action head {budget.head_steps} steps over each run's frozen encoder (the heads are what "
-            "is evaluated), "
+            f"then a fresh action head trained {budget.head_steps} steps over each run's frozen encoder (the heads "
+            "are what is evaluated), "
             if budget.head_steps
             else ""
         )
