@@ -223,3 +223,15 @@ def test_random_shift_over_a_latent_cache_warns_that_the_teacher_is_not_shifted(
                               latent_cache=str(path), overrides=shift, progress=False)  # fmt: skip
     with pytest.warns(UserWarning, match="teacher's clip stays unshifted"):
         trainer._prepare(cfg)
+
+
+def test_a_pixel_variant_given_a_latent_cache_trains_from_pixels_and_says_so(built, tmp_path):
+    from enfold.train import trainer
+
+    dataset, path, _ = built
+    pixels = ("loss.variant=action-only",)
+    cfg = trainer.TrainConfig(dataset=str(dataset.root), output=str(tmp_path / "run"), steps=1, batch_size=4,
+                              latent_cache=str(path), overrides=pixels, progress=False)  # fmt: skip
+    with pytest.warns(UserWarning, match="trains from pixels: the latent cache .* is not read"):
+        run = trainer._prepare(cfg)
+    assert run.windows.latent_cache is None

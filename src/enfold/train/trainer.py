@@ -550,8 +550,10 @@ def _open_latent_cache(
     """The precomputed latents, refused if the dataset, the clip geometry or the VAE changed since."""
     if not path:
         return {}
-    if not config.uses_generator:
-        raise ValueError(f"variant {config.loss.variant!r} trains from pixels; --latent-cache does not apply")
+    if not config.uses_generator:  # so one command trains every variant side by side, a flag apart
+        warnings.warn(f"variant {config.loss.variant!r} trains from pixels: the latent cache {path} is not read",
+                      stacklevel=2)  # fmt: skip
+        return {}
     from .caches import LatentCache, vae_identity
 
     return {"latent_cache": LatentCache(path, dataset, config, vae_identity(model.vae))}
