@@ -214,24 +214,21 @@ def test_a_frame_separable_vae_is_cached_frame_by_frame(built, tiny_config, tmp_
     torch.testing.assert_close(cached, reference, atol=1e-3 * manifest["max_abs_latent"] + 1e-5, rtol=0)
 
 
-def test_random_shift_over_a_latent_cache_warns_that_the_teacher_is_not_shifted(built, tmp_path):
+def _prepare_over_the_cache(built, tmp_path, override: str, warning: str):
+    """Prepare a one-step run with the latent cache and one config override; the warning it must give."""
     from enfold.train import trainer
 
     dataset, path, _ = built
-    shift = ("training.random_shift=4",)
     cfg = trainer.TrainConfig(dataset=str(dataset.root), output=str(tmp_path / "run"), steps=1, batch_size=4,
-                              latent_cache=str(path), overrides=shift, progress=False)  # fmt: skip
-    with pytest.warns(UserWarning, match="teacher's clip stays unshifted"):
-        trainer._prepare(cfg)
+                              latent_cache=str(path), overrides=(override,), progress=False)  # fmt: skip
+    with pytest.warns(UserWarning, match=warning):
+        return trainer._prepare(cfg)
+
+
+def test_random_shift_over_a_latent_cache_warns_that_the_teacher_is_not_shifted(built, tmp_path):
+    _prepare_over_the_cache(built, tmp_path, "training.random_shift=4", "teacher's clip stays unshifted")
 
 
 def test_a_pixel_variant_given_a_latent_cache_trains_from_pixels_and_says_so(built, tmp_path):
-    from enfold.train import trainer
-
-    dataset, path, _ = built
-    pixels = ("loss.variant=action-only",)
-    cfg = trainer.TrainConfig(dataset=str(dataset.root), output=str(tmp_path / "run"), steps=1, batch_size=4,
-                              latent_cache=str(path), overrides=pixels, progress=False)  # fmt: skip
-    with pytest.warns(UserWarning, match="trains from pixels: the latent cache .* is not read"):
-        run = trainer._prepare(cfg)
+    run = _prepare_over_the_cache(built, tmp_path, "loss.variant=action-only", "trains from pixels: .* is not read")
     assert run.windows.latent_cache is None
