@@ -1,10 +1,10 @@
-"""The machine a wall time was measured on: the host's share of the CPU (steal) from /proc/stat."""
+"""The machine a wall time was measured on: the CPU (name, family, model) and the host's share of it (steal)."""
 
 from __future__ import annotations
 
 import pytest
 
-from enfold.bench.machine import CpuTimes, steal_share
+from enfold.bench.machine import CpuTimes, cpu_name, steal_share
 from enfold.demo import steal_summary, stolen
 
 
@@ -41,3 +41,12 @@ def test_reports_weigh_the_steal_by_wall_time():
     assert stolen(stages["collect"]) == ", 50% of the CPU taken by the host"
     assert stolen({"cpu_steal": 0.01}) == ""  # below 5% it is not worth a word
     assert steal_summary({"copied": {"reused": True}}).startswith("CPU steal: not measured")
+
+
+def test_cpu_name_tells_two_generations_of_one_name_apart(tmp_path):
+    block = "processor\t: {n}\nvendor_id\t: AuthenticAMD\ncpu family\t: {f}\nmodel\t\t: {m}\nmodel name\t: AMD EPYC\n\n"
+    info = tmp_path / "cpuinfo"
+    info.write_text(block.format(n=0, f=25, m=17) + block.format(n=1, f=26, m=2))  # only the first CPU's block is read
+    assert cpu_name(info) == "AMD EPYC (family 25, model 17)"
+    info.write_text("processor\t: 0\nmodel name\t: Some CPU\n")  # no family or model given: the name alone
+    assert cpu_name(info) == "Some CPU"
