@@ -18,15 +18,13 @@ PROC_CPUINFO = Path("/proc/cpuinfo")
 def cpu_name(cpuinfo: Path = PROC_CPUINFO) -> str:
     """The CPU's model name (/proc/cpuinfo) with its family and model numbers where given (two CPUs of one name, e.g.
     "AMD EPYC" on two generations, ran this project's stages at 1.5-2x apart), or what `platform` knows off Linux."""
+    fields: dict[str, str] = {}
     try:
-        fields = {}
         for line in cpuinfo.read_text().splitlines():
             key, _, value = line.partition(":")
-            if not key.strip():  # the first processor's block ends at its blank line
-                break
-            fields.setdefault(key.strip(), value.strip())
+            fields.setdefault(key.strip(), value.strip())  # the first processor's values
     except OSError:
-        fields = {}
+        pass
     if name := fields.get("model name"):
         family, model = fields.get("cpu family"), fields.get("model")
         return f"{name} (family {family}, model {model})" if family and model else name
