@@ -533,10 +533,10 @@ def build_parser() -> argparse.ArgumentParser:
     # the commands of the evaluation, serving, benchmark and analysis parts register their own flags
     from .analysis import commands as analyses
     from .bench import latency
-    from .eval import closed_loop, real_score
+    from .eval import closed_loop, compare, real_score
     from .serve import export, server
 
-    for part in (closed_loop, real_score, server, export, latency, analyses):
+    for part in (closed_loop, compare, real_score, server, export, latency, analyses):
         part.add_command(sub)
     return parser
 

@@ -44,6 +44,8 @@ from .demo import (
     train_head,
     with_head_stage,
 )
+from .eval.compare import paired_bootstrap, success_rows, verdict
+from .eval.report import EvalResult
 
 KINDS = ("ablation", "recipe", "scarce-labels")
 POLICY_VARIANTS = ("multi-level", "single-level", "future-pixels", "action-only")  # closed-loop success
@@ -59,7 +61,6 @@ ORDERINGS = (
 )
 HELDOUT_SEED_OFFSET = 8_000  # held-out PSNR clips: past the demonstrations' and the demo pool's seeds of each task
 VIDEO_SEED_OFFSET = 5_000  # the scarce-label study's action-free videos (as the demo's pool)
-BOOTSTRAP_RESAMPLES = 2000
 
 
 @dataclass(frozen=True)
@@ -396,42 +397,8 @@ def _psnr(output: Path, run_dir: Path, out: Path, plan: StudyPlan) -> None:
 
 def success_matrix(output: Path, name: str, seeds: int) -> tuple[np.ndarray, list[tuple[str, int]]]:
     """(seeds, episodes) 0/1 success of one run over its training seeds, episodes in (task, episode seed) order."""
-    rows, keys = [], None
-    for seed in range(seeds):
-        results = json.loads((output / "eval" / f"{name}-seed{seed}" / "results.json").read_text())
-        outcome = {(e["task"], int(e["seed"])): float(e["success"]) for e in results["episodes"]}
-        keys = keys or sorted(outcome)
-        if sorted(outcome) != keys:
-            raise ValueError(f"{name} seed {seed} was evaluated on other episodes than seed 0")
-        rows.append([outcome[k] for k in keys])
-    return np.asarray(rows), keys or []
-
-
-def paired_bootstrap(
-    a: np.ndarray, b: np.ndarray | None = None, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0
-) -> tuple[float, float, float]:
-    """Mean of a - b (or of a) over (training seeds, items) with a 95% interval: training seeds and items are
-    resampled with replacement, the same draws for a and b (paired: the same training seed index and episode)."""
-    diff = a if b is None else a - b
-    if diff.ndim != 2 or diff.size == 0:
-        raise ValueError(f"expected a (seeds, items) array, got shape {diff.shape}")
-    rng = np.random.default_rng(seed)
-    seeds, items = diff.shape
-    draws = np.empty(resamples)
-    for i in range(resamples):
-        s = rng.integers(0, seeds, seeds)
-        e = rng.integers(0, items, items)
-        draws[i] = diff[np.ix_(s, e)].mean()
-    low, high = np.percentile(draws, [2.5, 97.5])
-    return float(diff.mean()), float(low), float(high)
-
-
-def verdict(low: float, high: float) -> str:
-    if low > 0:
-        return "holds"
-    if high < 0:
-        return "reversed"
-    return "not resolved (the interval spans 0)"
+    paths = [output / "eval" / f"{name}-seed{seed}" / "results.json" for seed in range(seeds)]
+    return success_rows([EvalResult.load(p) for p in paths], [f"{name} seed {seed}" for seed in range(seeds)])
 
 
 # --- report ----------------------------------------------------------------------------------------------------------
