@@ -55,7 +55,7 @@ def test_the_command_prints_and_writes_the_comparison(tmp_path, capsys):
     argv = ["compare", "--a", str(a), "--b", str(b / "results.json"), "--names", "E", "AO", "--output", str(out)]
     assert main(argv) == 0
     printed = capsys.readouterr().out
-    assert "**E - AO: +62.5 points" in printed and "E won 5 episodes and lost 0; ratio 6.00x" in printed
+    assert "**E - AO: +62.5 points [" in printed and "**, E ahead; E won 5 episodes and lost 0; ratio 6.00x" in printed
     assert "| reach-v3 | 100% | 0% |" in printed
     saved = json.loads((out / "compare.json").read_text())
     assert saved["won"] == 5 and saved["success"] == {"E": [0.75], "AO": [0.125]}

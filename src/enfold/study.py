@@ -44,7 +44,7 @@ from .demo import (
     train_head,
     with_head_stage,
 )
-from .eval.compare import paired_bootstrap, success_rows, verdict
+from .eval.compare import paired_bootstrap, success_rows
 from .eval.report import EvalResult
 
 KINDS = ("ablation", "recipe", "scarce-labels")
@@ -399,6 +399,14 @@ def success_matrix(output: Path, name: str, seeds: int) -> tuple[np.ndarray, lis
     """(seeds, episodes) 0/1 success of one run over its training seeds, episodes in (task, episode seed) order."""
     paths = [output / "eval" / f"{name}-seed{seed}" / "results.json" for seed in range(seeds)]
     return success_rows([EvalResult.load(p) for p in paths], [f"{name} seed {seed}" for seed in range(seeds)])
+
+
+def verdict(low: float, high: float) -> str:
+    if low > 0:
+        return "holds"
+    if high < 0:
+        return "reversed"
+    return "not resolved (the interval spans 0)"
 
 
 # --- report ----------------------------------------------------------------------------------------------------------

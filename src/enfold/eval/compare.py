@@ -47,14 +47,6 @@ def paired_bootstrap(
     return float(diff.mean()), float(low), float(high)
 
 
-def verdict(low: float, high: float) -> str:
-    if low > 0:
-        return "holds"
-    if high < 0:
-        return "reversed"
-    return "not resolved (the interval spans 0)"
-
-
 def success_rows(results: Sequence[EvalResult], names: Sequence[str]) -> tuple[np.ndarray, list[Episode]]:
     """(evaluations, episodes) 0/1 success, episodes in (task, episode seed) order; every evaluation must hold the
     same episodes, all finished (`names` name the evaluations in the errors)."""
@@ -162,7 +154,7 @@ def markdown(c: Comparison) -> str:
         lines.append(f"| {name} | {cells} | {100 * overall[0]:.1f}% [{100 * overall[1]:.1f}, {100 * overall[2]:.1f}] |")
     lines += [
         "",
-        f"**{na} - {nb}: {100 * mean:+.1f} points [{100 * low:+.1f}, {100 * high:+.1f}]**, {verdict(low, high)}; "
+        f"**{na} - {nb}: {100 * mean:+.1f} points [{100 * low:+.1f}, {100 * high:+.1f}]**, {_ahead(c, low, high)}; "
         f"{na} won {c.won} episodes and lost {c.lost}; ratio {c.ratio:.2f}x.",
         "",
         f"| task | {na} | {nb} |",
@@ -170,6 +162,14 @@ def markdown(c: Comparison) -> str:
     ]
     lines += [f"| {task} | {100 * ra:.0f}% | {100 * rb:.0f}% |" for task, (ra, rb) in c.per_task().items()]
     return "\n".join(lines) + "\n"
+
+
+def _ahead(c: Comparison, low: float, high: float) -> str:
+    if low > 0:
+        return f"{c.names[0]} ahead"
+    if high < 0:
+        return f"{c.names[1]} ahead"
+    return "not resolved (the interval spans 0)"
 
 
 def plot(c: Comparison, path: Path) -> Path:
