@@ -55,7 +55,7 @@ def success_rows(results: Sequence[EvalResult], names: Sequence[str]) -> tuple[n
         if result.errors:
             raise ValueError(
                 f"{name}: {len(result.errors)} episodes failed every attempt, so its success rate leaves them out; "
-                "run its `enfold eval` command again to finish them"
+                "run its `enfold eval` command again (the same --output resumes) to finish them"
             )
         outcome = {(r.task, int(r.seed)): float(r.success) for r in result.episodes}
         if keys is None:
