@@ -233,7 +233,7 @@ def _run_study(output: Path, plan: StudyPlan, progress: bool, say: Callable[[str
             result = output / "eval" / f"{name}-seed{seed}" / "results.json"
             log.run(
                 f"eval {name} seed {seed}",
-                result.is_file,
+                lambda r=result: r.is_file() and EvalResult.load(r).complete,  # a rerun finishes failed episodes
                 lambda r=run_dir: _evaluate(
                     policy_dir(r, budget) / "control", output / "eval" / r.name, budget, progress, videos=0
                 ),
