@@ -14,8 +14,6 @@ from enfold.eval.compare import compare
 from enfold.eval.report import EvalResult
 from enfold.eval.rollout import EpisodeFailure, EpisodeRecord
 
-TASKS = ("reach-v3", "push-v3")
-
 
 def _evaluation(directory: Path, successes: dict[str, list[int]], first_seed: int = 100) -> Path:
     """results.json of an evaluation whose episode i of each task (seed first_seed + i) succeeded as given."""

@@ -17,6 +17,7 @@ import argparse
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -81,9 +82,9 @@ class Comparison:
     b: np.ndarray
     episodes: list[Episode]
 
-    @property
+    @cached_property
     def difference(self) -> tuple[float, float, float]:
-        """Mean A - B and its 95% paired interval (fractions, not points)."""
+        """Mean A - B and its 95% paired interval (fractions, not points); the bootstrap runs once."""
         return paired_bootstrap(self.a, self.b)
 
     @property
