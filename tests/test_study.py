@@ -51,8 +51,13 @@ def test_study_plans():
         study_plan("recipe", head_steps=-1)
     with pytest.raises(ValueError, match="study must be one of"):
         study_plan("nope")
-    with pytest.raises(ValueError, match="labelled_per_task belong to the scarce-labels study"):
-        study_plan("ablation", labelled_per_task=1)
+    scarce_ablation = study_plan("ablation", labelled_per_task=1)  # the ablation where the representation decides
+    assert (scarce_ablation.labelled_per_task, scarce_ablation.budget.demos_per_task) == (1, 10)
+    assert study_plan("recipe").labelled_per_task is None  # the budget's demonstrations
+    with pytest.raises(ValueError, match="video_per_task, video_ratio belong to the scarce-labels study"):
+        study_plan("ablation", video_per_task=5, video_ratio=0.5)
+    with pytest.raises(ValueError, match="labelled_per_task must be at least 1, got 0"):
+        study_plan("ablation", labelled_per_task=0)
     with pytest.raises(ValueError, match="video_per_task must be at least 1, got 0"):
         study_plan("scarce-labels", video_per_task=0)
     with pytest.raises(ValueError, match=r"video_ratio must be in \(0, 1\), got 1.0"):

@@ -525,7 +525,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--parallel", type=int, default=1, help="training runs side by side, one torch thread each (2 on 2 cores)"
     )
     scarce = "scarce-labels only: "
-    study.add_argument("--labelled-per-task", type=int, help=scarce + "labelled demonstrations per task (default 1)")
+    study.add_argument(
+        "--labelled-per-task",
+        type=int,
+        help="labelled demonstrations per task (scarce-labels: default 1; the others: the budget's)",
+    )
     study.add_argument("--videos-per-task", type=int, help=scarce + "action-free videos per task (default 30)")
     study.add_argument("--video-ratio", type=float, help=scarce + "the videos' share of each batch (default 0.5)")
     study.set_defaults(func=_study)

@@ -118,15 +118,18 @@ def study_plan(
     """The plan of `enfold study --study KIND --budget B [--seeds N]` (smoke: 2 seeds, minutes, for tests).
 
     The scarce-label study's sizes (labelled demonstrations and action-free videos per task, the videos' share of a
-    batch) default to 1, 30 and 0.5 (smoke: 1, 2); other studies refuse them. One label per task, because at 3 the
-    labels were not scarce at this budget (action-only 50% with 3, 52% with 10; README, "Studies").
+    batch) default to 1, 30 and 0.5 (smoke: 1, 2); the other studies refuse the videos' two. One label per task,
+    because at 3 the labels were not scarce at this budget (action-only 50% with 3, 52% with 10; README, "Studies").
+    `labelled_per_task` also sets the demonstrations of the ablation and the recipe study (default: the budget's),
+    so the supervision ablation can run where the representation decides success (one label per task).
     """
     if kind not in KINDS:
         raise ValueError(f"study must be one of {KINDS}, got {kind!r}")
     sizes = {"labelled_per_task": labelled_per_task, "video_per_task": video_per_task, "video_ratio": video_ratio}
     given = {k: v for k, v in sizes.items() if v is not None}
-    if given and kind != "scarce-labels":
-        raise ValueError(f"{', '.join(given)} belong to the scarce-labels study, not {kind!r}")
+    videos = [k for k in given if k != "labelled_per_task"]
+    if videos and kind != "scarce-labels":
+        raise ValueError(f"{', '.join(videos)} belong to the scarce-labels study, not {kind!r}")
     for key in ("labelled_per_task", "video_per_task"):
         if key in given and given[key] < 1:
             raise ValueError(f"{key} must be at least 1, got {given[key]}")
@@ -142,7 +145,7 @@ def study_plan(
     if seeds < 1:
         raise ValueError(f"seeds must be at least 1, got {seeds}")
     if kind in ("ablation", "recipe"):
-        return StudyPlan(kind, plan, seeds, psnr_clips_per_task=1 if smoke else 2)
+        return StudyPlan(kind, plan, seeds, psnr_clips_per_task=1 if smoke else 2, labelled_per_task=labelled_per_task)
     scarce_sizes = {"labelled_per_task": 1, "video_per_task": 2 if smoke else 30, **given}
     return StudyPlan(kind, plan, seeds, **scarce_sizes)
 
