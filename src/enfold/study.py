@@ -429,7 +429,7 @@ def write_study_report(output: str | Path) -> Path:
     labelled = plan.labelled_per_task or budget.demos_per_task
     lines = [f"# enfold study: {plan.kind}", ""]
     lines += [
-        f"Budget `{budget.name}`: {labelled} labelled demonstrations per task"
+        f"Budget `{budget.name}`: {labelled} labelled demonstration{'s' if labelled != 1 else ''} per task"
         + (
             f", {plan.video_per_task} action-free videos per task (ratio {plan.video_ratio}: the runs with them train"
             f" on batches of {mixed_batch_size(budget.batch_size, plan.video_ratio)}, the labelled windows of every"
