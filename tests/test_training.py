@@ -190,6 +190,24 @@ def test_action_head_stage_can_continue_the_joint_runs_own_head(dataset, tmp_pat
         train(_config(dataset, tmp_path / "joint2", continue_head=True))
 
 
+def test_head_tail_trains_the_action_head_alone_over_a_still_encoder_and_resumes_exactly(dataset, tmp_path):
+    tail = dict(steps=6, save_every=3, overrides=("training.head_tail=0.5",))  # steps 4-6: the head alone
+    run = train(_config(dataset, tmp_path / "tail", **tail))
+    assert run.first["g2r"] > 0 and run.first["r2g"] > 0
+    assert run.last["g2r"] == run.last["r2g"] == 0.0 and run.last["action"] > 0  # no generator ran in the tail
+    assert run.tail_from == 3 and train(_config(dataset, tmp_path / "none", steps=2)).tail_from is None
+    before, after = _weights(tmp_path / "tail", 3), _weights(tmp_path / "tail", 6)
+    still = [k for k in before if not k.startswith("action_head.")]
+    assert any(k.startswith("encoder.") for k in still) and any(k.startswith("generator.") for k in still)
+    assert all(torch.equal(before[k], after[k]) for k in still)  # exactly: no step, no weight decay
+    assert all(not torch.equal(before[k], after[k]) for k in after if k.startswith("action_head.blocks"))
+    assert train(_config(dataset, tmp_path / "split", **tail, stop_after=4)).steps == 4  # stopped inside the tail
+    assert train(_config(dataset, tmp_path / "split", **tail, resume=True)).steps == 6
+    assert max(float((after[k] - v).abs().max()) for k, v in _weights(tmp_path / "split", 6).items()) <= 1e-6
+    with pytest.raises(ValueError, match=r"training.head_tail is a share of the steps, in \[0, 1\), got 1.0"):
+        train(_config(dataset, tmp_path / "all", overrides=("training.head_tail=1.0",)))
+
+
 def test_existing_run_needs_resume_and_resume_needs_a_checkpoint(dataset, tmp_path):
     train(_config(dataset, tmp_path / "run", steps=3))
     with pytest.raises(FileExistsError, match="pass --resume"):
@@ -469,3 +487,12 @@ def test_action_head_stage_in_two_fsdp_processes_keeps_the_encoder_exactly(datas
     encoder = [k for k in head if k.startswith("encoder.")]
     assert encoder and all(torch.equal(head[k], joint[k]) for k in encoder)  # sharded, EMA'd, and still not moved
     assert all(not torch.equal(head[k], joint[k]) for k in head if k.startswith("action_head.blocks"))
+
+
+def test_head_tail_in_two_fsdp_processes_moves_the_action_head_alone(dataset, tmp_path):
+    run = tmp_path / "tail"
+    _torchrun_train(dataset, run, "--set", "training.head_tail=0.5")  # steps 3 and 4: the head alone
+    before, after = _weights(run, 2), _weights(run, 4)
+    still = [k for k in before if not k.startswith("action_head.")]
+    assert still and all(torch.equal(before[k], after[k]) for k in still)  # sharded and still exactly unmoved
+    assert all(not torch.equal(before[k], after[k]) for k in after if k.startswith("action_head.blocks"))

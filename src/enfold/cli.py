@@ -179,6 +179,8 @@ def _train(args: argparse.Namespace) -> int:
             f"{k} {result.first.get(k, float('nan')):.4f} -> {result.last.get(k, float('nan')):.4f}"
             for k in ("g2r", "r2g", "action")
         )
+        if result.tail_from is not None:
+            losses += f"; from step {result.tail_from + 1} the action head alone (training.head_tail)"
         print(
             f"trained {result.steps} steps in {result.wall_s:.0f} s, {result.passes:.1f} passes over {result.windows} "
             f"windows ({losses}); checkpoint {result.checkpoint}; "

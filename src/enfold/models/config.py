@@ -219,6 +219,9 @@ class TrainingConfig:
     # U, G2R and the teacher see the scene where it is (a latent cache stays consistent); action-only's encoder, on
     # the task route, reads the shifted copy itself
     task_shift: int = 0
+    # the last this share of joint training's steps trains the action head alone over the then-still encoder (the
+    # action-head stage inside the run: z stops moving under the head, and those steps run no generator)
+    head_tail: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -442,6 +445,8 @@ def _validate(config: EnfoldConfig) -> None:
     tr = config.training
     if tr.random_shift < 0 or tr.task_shift < 0:
         raise ValueError(f"{name}: training.random_shift and training.task_shift are paddings in pixels, >= 0")
+    if not 0.0 <= tr.head_tail < 1.0:
+        raise ValueError(f"{name}: training.head_tail is a share of the steps, in [0, 1), got {tr.head_tail}")
     if tr.task_shift and tr.random_shift:
         raise ValueError(f"{name}: training.task_shift shifts the task head's input only; random_shift shifts all")
     if config.data.normalization not in ("mean_std", "quantile"):

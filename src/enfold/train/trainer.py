@@ -120,6 +120,7 @@ class TrainResult:
     control: Path | None
     passes: float = 0.0  # labelled windows seen / labelled windows held: a head that generalises needs many (README)
     windows: int = 0  # labelled windows of the dataset(s)
+    tail_from: int | None = None  # the head tail's first step (training.head_tail; None: none), G2R and R2G 0 after
 
 
 def model_config(cfg: TrainConfig) -> EnfoldConfig:
@@ -140,7 +141,7 @@ def model_config(cfg: TrainConfig) -> EnfoldConfig:
     return config.replace(loss=loss)
 
 
-def _accelerator(cfg: TrainConfig):
+def _accelerator(cfg: TrainConfig, unused_parameters: bool = False):
     from accelerate import Accelerator
     from accelerate.utils import DistributedDataParallelKwargs
 
@@ -154,7 +155,8 @@ def _accelerator(cfg: TrainConfig):
     # accelerate's plugin (1.16 shards only across GPUs; on CPU it would silently train DDP) but FSDP2 applied by
     # the trainer (train/fsdp.py) on CPU and GPU alike; accelerate keeps the process group, autocast and backward.
     accelerator = Accelerator(
-        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=False)],
+        # a head tail (training.head_tail) leaves the encoder, F and G without gradients in its steps
+        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=unused_parameters)],
         cpu=not torch.cuda.is_available(),
         **kwargs,
     )
@@ -224,6 +226,7 @@ class _Run:
     global_batch: int
     per_rank: int
     last_checkpoint: Path | None
+    tail_from: int  # joint training's head tail starts at this step (total_steps: no tail)
 
     @property
     def main(self) -> bool:
@@ -277,9 +280,11 @@ def train(cfg: TrainConfig, before_step: Callable[[int], None] | None = None) ->
             control = export_control(run.run_dir, unwrapped, run.normalizer, ema, env_config, state_dict=weights)
     run.accelerator.wait_for_everyone()
     wall = time.perf_counter() - clock["started"]
+    tail_from = run.tail_from if run.tail_from < run.total_steps else None
     return TrainResult(
-        run.run_dir, state.step, first or {}, last, wall, run.last_checkpoint, control, _passes(run), len(run.windows)
-    )
+        run.run_dir, state.step, first or {}, last, wall, run.last_checkpoint, control, _passes(run), len(run.windows),
+        tail_from,
+    )  # fmt: skip
 
 
 def _passes(run: _Run) -> float:
@@ -291,9 +296,11 @@ def _passes(run: _Run) -> float:
 
 
 def train_step(run: _Run, stream: Iterator[EnfoldBatch]) -> dict[str, float]:
-    """One optimizer step: per micro-batch augment, forward (one encoder and one generator pass, the three losses),
-    stop on a non-finite loss, backward; then clip, AdamW, schedule, EMA. Returns the step's mean losses."""
+    """One optimizer step: per micro-batch augment, forward (one encoder and one generator pass, the three losses;
+    in a head tail the encoder's pass and the action loss alone), stop on a non-finite loss, backward; then clip,
+    AdamW, schedule, EMA. Returns the step's mean losses."""
     cfg, state, accelerator = run.cfg, run.state, run.accelerator
+    stage = _step_stage(run)
     sums = dict.fromkeys(("total", *LOSS_KEYS), 0.0)
     for micro in range(cfg.grad_accum):
         batch = next(stream)
@@ -306,7 +313,7 @@ def train_step(run: _Run, stream: Iterator[EnfoldBatch]) -> dict[str, float]:
             noise = _step_generator(cfg.seed, state.step, micro, accelerator.process_index)
             batch = random_shift(batch, run.config.training.random_shift, noise)
             batch = task_shift(batch, run.config.training.task_shift, noise)
-            losses = run.ddp_model(batch, generator=noise, stage=cfg.stage)
+            losses = run.ddp_model(batch, generator=noise, stage=stage)
             _stop_if_not_finite(run, losses)
             accelerator.backward(losses.total / cfg.grad_accum)
         for key in sums:
@@ -326,10 +333,24 @@ def train_step(run: _Run, stream: Iterator[EnfoldBatch]) -> dict[str, float]:
     return sums
 
 
+def _step_stage(run: _Run) -> str:
+    """The stage this step trains: the run's own, except in joint training's head tail (training.head_tail), where
+    the action head alone fits a z that no longer moves (the encoder, F and G get no gradient, so AdamW leaves them
+    exactly as they are, and no generator runs)."""
+    if run.state.step < run.tail_from:
+        return run.cfg.stage
+    run.model.encoder.eval()  # still from here on, as in the action-head stage
+    return "action-head"
+
+
 def _prepare(cfg: TrainConfig) -> _Run:
     """Check the arguments and the dataset, build the model, data, optimizer and schedule; restore a resumed run."""
     _check_arguments(cfg)
-    accelerator = _accelerator(cfg)
+    config = model_config(cfg)
+    training = config.training
+    total_steps = cfg.steps or training.steps
+    tail_steps = round(training.head_tail * total_steps) if cfg.stage == "joint" else 0
+    accelerator = _accelerator(cfg, unused_parameters=tail_steps > 0)
     rank, world = accelerator.process_index, accelerator.num_processes
     run_dir = Path(cfg.output)
     checkpoints = list_checkpoints(run_dir)
@@ -339,9 +360,6 @@ def _prepare(cfg: TrainConfig) -> _Run:
         )
     if cfg.resume and not checkpoints:
         raise CheckpointError(f"--resume: no checkpoint in {run_dir / 'checkpoints'}")
-    config = model_config(cfg)
-    training = config.training
-    total_steps = cfg.steps or training.steps
     global_batch = cfg.batch_size or training.global_batch_size
     if global_batch % (world * cfg.grad_accum):
         raise ValueError(
@@ -460,7 +478,7 @@ def _prepare(cfg: TrainConfig) -> _Run:
     return _Run(
         cfg, config, accelerator, run_dir, datasets, normalizer, windows, video_windows, video_per_batch, model,
         ddp_model, parameters, optimizer, scheduler, ema, state, total_steps, global_batch, per_rank,
-        checkpoints[-1] if checkpoints else None,
+        checkpoints[-1] if checkpoints else None, total_steps - tail_steps,
     )  # fmt: skip
 
 
