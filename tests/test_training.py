@@ -208,6 +208,22 @@ def test_head_tail_trains_the_action_head_alone_over_a_still_encoder_and_resumes
         train(_config(dataset, tmp_path / "all", overrides=("training.head_tail=1.0",)))
 
 
+def test_tail_restart_starts_the_head_tail_at_the_peak_rate_and_resumes_exactly(dataset, tmp_path):
+    restart = dict(steps=8, save_every=4, overrides=("training.head_tail=0.5", "training.tail_restart=true"))
+    run = train(_config(dataset, tmp_path / "restart", **restart))
+    assert run.tail_from == 4
+    rates = [r["lr"] / 1e-3 for r in read_metrics(tmp_path / "restart")]  # the rate of the step after each logged
+    # 4 joint steps (warm-up of 1, then cosine to 0), then the same over the 4 tail steps
+    assert rates == pytest.approx([1.0, 0.75, 0.25, 0.0, 1.0, 0.75, 0.25, 0.0])
+    before, after = _weights(tmp_path / "restart", 4), _weights(tmp_path / "restart", 8)
+    assert all(torch.equal(before[k], after[k]) for k in before if not k.startswith("action_head."))
+    assert train(_config(dataset, tmp_path / "split", **restart, stop_after=6)).steps == 6  # stopped inside the tail
+    assert train(_config(dataset, tmp_path / "split", **restart, resume=True)).steps == 8
+    assert max(float((after[k] - v).abs().max()) for k, v in _weights(tmp_path / "split", 8).items()) <= 1e-6
+    with pytest.raises(ValueError, match=r"training\.tail_restart restarts the rate for the head tail"):
+        train(_config(dataset, tmp_path / "none", overrides=("training.tail_restart=true",)))
+
+
 def test_existing_run_needs_resume_and_resume_needs_a_checkpoint(dataset, tmp_path):
     train(_config(dataset, tmp_path / "run", steps=3))
     with pytest.raises(FileExistsError, match="pass --resume"):

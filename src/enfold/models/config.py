@@ -222,6 +222,9 @@ class TrainingConfig:
     # the last this share of joint training's steps trains the action head alone over the then-still encoder (the
     # action-head stage inside the run: z stops moving under the head, and those steps run no generator)
     head_tail: float = 0.0
+    # the head tail starts its own warm-up and cosine from the peak rate (a warm restart): joint training anneals over
+    # the steps before it, and the head alone then trains at the full rate, as the separate action-head stage does
+    tail_restart: bool = False
 
 
 @dataclass(frozen=True)
@@ -447,6 +450,8 @@ def _validate(config: EnfoldConfig) -> None:
         raise ValueError(f"{name}: training.random_shift and training.task_shift are paddings in pixels, >= 0")
     if not 0.0 <= tr.head_tail < 1.0:
         raise ValueError(f"{name}: training.head_tail is a share of the steps, in [0, 1), got {tr.head_tail}")
+    if tr.tail_restart and not tr.head_tail:
+        raise ValueError(f"{name}: training.tail_restart restarts the rate for the head tail; set training.head_tail")
     if tr.task_shift and tr.random_shift:
         raise ValueError(f"{name}: training.task_shift shifts the task head's input only; random_shift shifts all")
     if config.data.normalization not in ("mean_std", "quantile"):

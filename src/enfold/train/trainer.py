@@ -433,9 +433,8 @@ def _prepare(cfg: TrainConfig) -> _Run:
         lr=cfg.learning_rate if cfg.learning_rate is not None else training.learning_rate,
         weight_decay=cfg.weight_decay if cfg.weight_decay is not None else training.weight_decay,
     )
-    from transformers import get_cosine_schedule_with_warmup
-
-    scheduler = get_cosine_schedule_with_warmup(optimizer, min(cfg.warmup_steps, total_steps // 10 + 1), total_steps)
+    restart_at = total_steps - tail_steps if training.tail_restart else None
+    scheduler = _schedule(optimizer, cfg.warmup_steps, total_steps, restart_at)
     ema = (
         {
             k: v.detach().clone().float()
@@ -480,6 +479,26 @@ def _prepare(cfg: TrainConfig) -> _Run:
         ddp_model, parameters, optimizer, scheduler, ema, state, total_steps, global_batch, per_rank,
         checkpoints[-1] if checkpoints else None, total_steps - tail_steps,
     )  # fmt: skip
+
+
+def _schedule(optimizer: torch.optim.Optimizer, warmup_steps: int, total_steps: int, restart_at: int | None) -> Any:
+    """Linear warm-up then cosine to 0 over the run; with `restart_at` (training.tail_restart), that over the steps
+    before it and again over the steps from it, so the head tail starts at the peak rate."""
+    from transformers import get_cosine_schedule_with_warmup
+
+    if restart_at is None:
+        return get_cosine_schedule_with_warmup(optimizer, min(warmup_steps, total_steps // 10 + 1), total_steps)
+
+    def factor(step: int, steps: int) -> float:  # transformers' warm-up and half cosine, over `steps`
+        warmup = min(warmup_steps, steps // 10 + 1)
+        if step < warmup:
+            return step / max(1, warmup)
+        return max(0.0, 0.5 * (1.0 + math.cos(math.pi * (step - warmup) / max(1, steps - warmup))))
+
+    def rate(step: int) -> float:
+        return factor(step, restart_at) if step < restart_at else factor(step - restart_at, total_steps - restart_at)
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, rate)
 
 
 def _batches(run: _Run) -> Iterator[EnfoldBatch]:
