@@ -55,6 +55,14 @@ def _weights(run, step):
     return load_file(run / "checkpoints" / f"step-{step:06d}" / "model.safetensors")
 
 
+def _stopped_and_resumed_matches(dataset, output, reference, stop_after, **over):
+    """A run stopped after `stop_after` steps and resumed to its end has `reference`'s last weights (to 1e-6)."""
+    assert train(_config(dataset, output, **over, stop_after=stop_after)).steps == stop_after
+    assert train(_config(dataset, output, **over, resume=True)).steps == over["steps"]
+    resumed = _weights(output, over["steps"])
+    assert max(float((reference[k] - v).abs().max()) for k, v in resumed.items()) <= 1e-6
+
+
 def test_resume_equals_an_uninterrupted_run(dataset, tmp_path):
     full = train(_config(dataset, tmp_path / "full"))
     assert full.steps == 6 and full.control == tmp_path / "full" / "control"
@@ -201,9 +209,7 @@ def test_head_tail_trains_the_action_head_alone_over_a_still_encoder_and_resumes
     assert any(k.startswith("encoder.") for k in still) and any(k.startswith("generator.") for k in still)
     assert all(torch.equal(before[k], after[k]) for k in still)  # exactly: no step, no weight decay
     assert all(not torch.equal(before[k], after[k]) for k in after if k.startswith("action_head.blocks"))
-    assert train(_config(dataset, tmp_path / "split", **tail, stop_after=4)).steps == 4  # stopped inside the tail
-    assert train(_config(dataset, tmp_path / "split", **tail, resume=True)).steps == 6
-    assert max(float((after[k] - v).abs().max()) for k, v in _weights(tmp_path / "split", 6).items()) <= 1e-6
+    _stopped_and_resumed_matches(dataset, tmp_path / "split", after, stop_after=4, **tail)  # inside the tail
     with pytest.raises(ValueError, match=r"training.head_tail is a share of the steps, in \[0, 1\), got 1.0"):
         train(_config(dataset, tmp_path / "all", overrides=("training.head_tail=1.0",)))
 
@@ -217,9 +223,7 @@ def test_tail_restart_starts_the_head_tail_at_the_peak_rate_and_resumes_exactly(
     assert rates == pytest.approx([1.0, 0.75, 0.25, 0.0, 1.0, 0.75, 0.25, 0.0])
     before, after = _weights(tmp_path / "restart", 4), _weights(tmp_path / "restart", 8)
     assert all(torch.equal(before[k], after[k]) for k in before if not k.startswith("action_head."))
-    assert train(_config(dataset, tmp_path / "split", **restart, stop_after=6)).steps == 6  # stopped inside the tail
-    assert train(_config(dataset, tmp_path / "split", **restart, resume=True)).steps == 8
-    assert max(float((after[k] - v).abs().max()) for k, v in _weights(tmp_path / "split", 8).items()) <= 1e-6
+    _stopped_and_resumed_matches(dataset, tmp_path / "split", after, stop_after=6, **restart)  # inside the tail
     with pytest.raises(ValueError, match=r"training\.tail_restart restarts the rate for the head tail"):
         train(_config(dataset, tmp_path / "none", overrides=("training.tail_restart=true",)))
 
