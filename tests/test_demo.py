@@ -63,6 +63,15 @@ def test_every_stage_ran_and_report_is_complete(demo):
         assert results["settings"]["checkpoint"] == str(output / run / "head" / "control")
     for task in BUDGETS["smoke"].tasks:
         assert f"| {task} |" in text
+    # the budget's head tail reaches both joint runs (not the heads' own stage): their last step trained the head alone
+    for run in RUNS:
+        train = json.loads((output / run / "run_config.json").read_text())["train"]
+        assert train["overrides"] == ["training.head_tail=0.25"], train["overrides"]
+        last = json.loads((output / run / "metrics.jsonl").read_text().splitlines()[-1])
+        assert last["step"] == 4 and last["loss/g2r"] == 0.0 and last["loss/action"] > 0, last
+        head = json.loads((output / run / "head" / "run_config.json").read_text())["train"]
+        assert head["overrides"] == []
+    assert "the last 1 training step of each policy train its action head alone" in text
     assert "4 flow draws (t, noise) per window in the action loss" in text  # the tiny preset's, from the export
     assert "imagination.png" in text and (output / "imagination" / "imagination.png").is_file()
     assert (output / "imagination" / "imagination.gif").is_file()

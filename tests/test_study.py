@@ -127,7 +127,9 @@ def test_scarce_label_study_smoke_mixes_the_videos(tmp_path, capsys):
     assert alone["video_datasets"] == []
     assert config["batch_size"] == 2 * alone["batch_size"]  # the videos come on top of the labelled windows
     frozen = json.loads((out / "runs" / "frozen-encoder-seed0" / "run_config.json").read_text())["train"]
-    assert frozen["overrides"] == ["loss.lambda_g2r=0"] and alone["overrides"] == []
+    tail = "training.head_tail=0.25"  # the smoke budget's head tail, before each run's own changes
+    assert frozen["overrides"] == [tail, "loss.lambda_g2r=0"] and alone["overrides"] == [tail]
+    assert "the last 1 of them the action head's alone" in report
     assert "| frozen-encoder |" in report and "- enfold - frozen-encoder:" in report
 
 

@@ -67,6 +67,7 @@ class DemoBudget:
     ema_decay: float | None = None  # EMA of the control weights (encoder + action head), exported for evaluation
     warmup_steps_generator: int = 0  # the teacher's pretraining before joint training (0: the teacher starts fresh)
     head_steps: int = 0  # then a fresh action head over each policy's frozen encoder (--stage action-head), evaluated
+    head_tail: float = 0.0  # the last this share of train_steps trains the action head alone (training.head_tail)
     episodes_per_task: int = 10
     max_episode_steps: int = 300
     replan_steps: int | None = None  # actions executed per chunk (None: the preset's)
@@ -95,6 +96,7 @@ BUDGETS: dict[str, DemoBudget] = {
         pool_demos_per_task=1,
         warmup_steps_generator=2,
         head_steps=2,
+        head_tail=0.25,  # the last of the 4 steps trains the head alone
         vae_image_steps=4,
         vae_batch_size=4,
         vae_eval_clips=2,
@@ -107,8 +109,10 @@ BUDGETS: dict[str, DemoBudget] = {
         imagine_windows=2,
     ),
     # VAE: 600 image steps of batch 4 reach 19.4 dB in ~2 min (300 of batch 8, the same frames: 16.6 dB); the teacher
-    # is not warmed up (measured +4 points [-5, +13] for ~7 min of pool collection, caching and warm-up).
-    "default": DemoBudget(name="default", vae_image_steps=600, vae_batch_size=4),
+    # is not warmed up (measured +4 points [-5, +13] for ~7 min of pool collection, caching and warm-up). 1200 joint
+    # steps then 600 of the action head alone cost what 1500 joint steps did: over three training seeds Enfold
+    # 49.3% -> 52.3%, action-only 50.3% -> 53.0% (README, "The recipe").
+    "default": DemoBudget(name="default", vae_image_steps=600, vae_batch_size=4, train_steps=1800, head_tail=0.333),
     "long": DemoBudget(
         name="long",
         demos_per_task=30,
@@ -468,6 +472,9 @@ def _train_config(
     from .train.checkpoint import list_checkpoints
     from .train.trainer import TrainConfig
 
+    joint = extra.get("stage", "joint") == "joint" and extra.get("variant") != "video-only"  # video-only has no head
+    if plan.head_tail and joint:
+        extra["overrides"] = (f"training.head_tail={plan.head_tail}", *extra.get("overrides", ()))
     return TrainConfig(
         dataset=str(output / dataset),
         output=str(run_dir),
@@ -647,6 +654,10 @@ def write_report(output: str | Path) -> Path:
         pool = budget.get("pool_demos_per_task", 0)
         source = f"a pool of {pool} more videos per task" if pool else "the demonstrations' video"
         teacher = f"the teacher (generator) is warmed up for {budget['warmup_steps_generator']} steps on {source}"
+    if budget.get("head_tail"):
+        tail = round(budget["head_tail"] * budget["train_steps"])
+        steps = f"{tail} training step{'s' if tail != 1 else ''}"
+        teacher += f"; the last {steps} of each policy train its action head alone over the then-still encoder"
     if budget.get("head_steps"):
         teacher += (
             f"; then a fresh action head trains {budget['head_steps']} steps over each policy's frozen encoder, and "

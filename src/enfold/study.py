@@ -439,6 +439,11 @@ def write_study_report(output: str | Path) -> Path:
         )
         + f", {budget.train_steps} training steps of {budget.batch_size} labelled windows per run, "
         + (
+            f"the last {round(budget.head_tail * budget.train_steps)} of them the action head's alone, "
+            if budget.head_tail
+            else ""
+        )
+        + (
             f"then a fresh action head trained {budget.head_steps} steps over each run's frozen encoder (the heads "
             "are what is evaluated), "
             if budget.head_steps
