@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -14,7 +15,13 @@ import pytest
 
 from enfold.cli import main
 from enfold.data.lerobot import DatasetError, LeRobotDataset
-from enfold.envs.collect import SEEDS_PER_TASK
+from enfold.envs.collect import (
+    MAX_ATTEMPTS_FACTOR,
+    SEEDS_PER_TASK,
+    CollectionReport,
+    _collect_task,
+    _first_round,
+)
 from enfold.envs.metaworld import MetaWorldConfig, MetaWorldEnv
 
 
@@ -106,3 +113,58 @@ def test_killed_collect_leaves_a_marked_incomplete_directory(tmp_path):
     assert not out.exists()
     with pytest.raises(DatasetError, match="incomplete"):
         LeRobotDataset(out)
+
+
+@dataclasses.dataclass
+class _Rollout:  # what `_collect_task` reads of an expert episode
+    seed: int
+    success: bool
+
+    def __len__(self) -> int:
+        return 60
+
+
+class _PoolFailingOn:
+    """A stand-in for the worker pool whose rollouts fail on the given seeds; it records the seeds in queue order."""
+
+    def __init__(self, failing: set[int]) -> None:
+        self.failing, self.queued = failing, []
+
+    def imap(self, function, jobs):
+        self.queued += [seed for _, seed, *_ in jobs]
+        return iter([(_Rollout(seed, seed not in self.failing), 80) for _, seed, *_ in jobs])
+
+
+class _Bar:
+    def update(self, n: int) -> None:
+        self.n = n
+
+    def set_postfix(self, **values) -> None:
+        self.values = values
+
+
+def test_failed_demos_are_replaced_by_later_seeds_after_the_queued_rounds():
+    push = SEEDS_PER_TASK  # push-v3 is MT10 task 1
+    pool = _PoolFailingOn({1, 2, push, *range(push + 3, push + 100)})
+    report, rollout = CollectionReport(output="unused"), (MetaWorldConfig(), 0.0)
+    rounds = [(task, _first_round(pool, task, 3, 0, rollout)) for task in ("reach-v3", "push-v3")]
+    assert pool.queued == [0, 1, 2, push, push + 1, push + 2]  # every task's first round queued before any is read
+    kept, attempts = _collect_task(pool, _Bar(), "reach-v3", 3, 0, rollout, report, rounds[0][1])
+    assert [episode.seed for episode, _ in kept] == [0, 3, 4] and attempts == 5  # 1 and 2 failed; 3 and 4 replace them
+    kept, attempts = _collect_task(pool, _Bar(), "push-v3", 3, 0, rollout, report, rounds[1][1])
+    # push fails from its fourth seed on: the replacements stop at MAX_ATTEMPTS_FACTOR x the demos asked for
+    assert [episode.seed - push for episode, _ in kept] == [1, 2] and attempts == MAX_ATTEMPTS_FACTOR * 3
+    assert pool.queued[-1] == push + MAX_ATTEMPTS_FACTOR * 3 - 1 and report.demos_dropped == 2 + 7
+    assert report.dropped[0] == {"task": "reach-v3", "seed": 1, "length": 60}
+
+
+def test_collection_workers_import_no_model_libraries():
+    # each spawned rollout worker imports this module: torch, transformers and diffusers would cost ~10 s of 2 cores
+    code = "import sys, enfold.envs.collect; print(sorted({'torch', 'transformers', 'diffusers'} & set(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+    import enfold  # the package's names still resolve, on first use
+
+    assert enfold.Enfold.__name__ == "Enfold" and "tiny" in enfold.PRESETS
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        enfold.nothing  # noqa: B018

@@ -1,7 +1,8 @@
 """`enfold collect --benchmark metaworld-mt10`: scripted-expert demonstrations of MT10 as a LeRobot v3.0 dataset.
 
-Episodes are rolled out in worker processes (rendering is the cost), one task at a time, and written in (task, seed)
-order, so the same arguments give the same dataset. Failed demonstrations are dropped, counted and replaced by the
+Episodes are rolled out in worker processes (rendering is the cost), every task's first round queued at once so that
+the workers keep rolling while this process encodes the videos, and written in (task, seed) order, so the same
+arguments give the same dataset. Failed demonstrations are dropped, counted and replaced by the
 next seed. Seeds are recorded in meta/enfold_collection.json; evaluation draws from a disjoint range.
 """
 
@@ -9,7 +10,7 @@ from __future__ import annotations
 
 import multiprocessing
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -125,10 +126,10 @@ def collect_metaworld(
             context.Pool(workers) as pool,
             tqdm(total=demos_per_task * len(tasks), desc="collect MetaWorld", unit="demo") as bar,
         ):
-            for task in tasks:
-                kept, attempts = _collect_task(
-                    pool, bar, task, demos_per_task, seed, (env_config, action_noise), report
-                )
+            rollout = (env_config, action_noise)
+            first_rounds = [(task, _first_round(pool, task, demos_per_task, seed, rollout)) for task in tasks]
+            for task, first_round in first_rounds:
+                kept, attempts = _collect_task(pool, bar, task, demos_per_task, seed, rollout, report, first_round)
                 if kept and writer is None:
                     writer = LeRobotWriter(
                         output,
@@ -180,6 +181,16 @@ def collect_metaworld(
     return report
 
 
+def _first_seed(task: str, seed: int) -> int:
+    return list(ALL_TASKS).index(task) * SEEDS_PER_TASK + seed  # MT10 tasks keep indices 0..9
+
+
+def _first_round(pool, task: str, demos: int, seed: int, rollout: tuple[MetaWorldConfig, float]) -> Iterator:
+    """The task's first `demos` seeds, queued now (`imap` dispatches at once; results come in seed order)."""
+    start = _first_seed(task, seed)
+    return pool.imap(_worker_rollout, [(task, start + i, *rollout) for i in range(demos)])
+
+
 def _collect_task(
     pool,
     bar,
@@ -188,15 +199,13 @@ def _collect_task(
     seed: int,
     rollout: tuple[MetaWorldConfig, float],
     report: CollectionReport,
+    first_round: Iterator,
 ) -> tuple[list, int]:
-    """`demos` successful episodes of one task, sorted by seed; failures are counted and replaced."""
-    next_seed = list(ALL_TASKS).index(task) * SEEDS_PER_TASK + seed  # MT10 tasks keep indices 0..9
-    kept, attempts = [], 0
-    while len(kept) < demos and attempts < MAX_ATTEMPTS_FACTOR * demos:
-        wanted = demos - len(kept)
-        jobs = [(task, next_seed + i, *rollout) for i in range(wanted)]
-        next_seed, attempts = next_seed + wanted, attempts + wanted
-        for episode, fps in pool.imap(_worker_rollout, jobs):
+    """`demos` successful episodes of one task, sorted by seed; failures are counted and replaced by later seeds."""
+    next_seed, attempts = _first_seed(task, seed) + demos, demos
+    kept, results = [], first_round
+    while True:
+        for episode, fps in results:
             if episode.success:
                 kept.append((episode, fps))
                 bar.update(1)
@@ -204,4 +213,9 @@ def _collect_task(
                 report.demos_dropped += 1
                 report.dropped.append({"task": task, "seed": episode.seed, "length": len(episode)})
             bar.set_postfix(task=task, kept=report.demos_kept + len(kept), dropped=report.demos_dropped)
+        wanted = min(demos - len(kept), MAX_ATTEMPTS_FACTOR * demos - attempts)
+        if wanted <= 0:
+            break
+        results = pool.imap(_worker_rollout, [(task, next_seed + i, *rollout) for i in range(wanted)])
+        next_seed, attempts = next_seed + wanted, attempts + wanted
     return sorted(kept, key=lambda item: item[0].seed), attempts
