@@ -298,6 +298,11 @@ def test_command_line(control, tmp_path, capsys):
     assert "drawer-close-v3" in capsys.readouterr().out
     rerun = parser.parse_args([*argv, "--output", str(tmp_path / "b"), "--seeds-from", str(tmp_path), "--videos", "0"])
     assert rerun.func(rerun) == 0 and EvalResult.load(tmp_path / "b").outcomes() == saved.outcomes()
+    assert saved.settings["sampling_steps"] == get_preset("tiny").action_head.sampling_steps  # the export's own
+    coarse = parser.parse_args([*argv, "--output", str(tmp_path / "d"), "--sampling-steps", "2"])
+    assert coarse.func(coarse) == 0 and EvalResult.load(tmp_path / "d").settings["sampling_steps"] == 2
+    with pytest.raises(ValueError, match="sampling_steps must be an integer >= 1, got 0"):
+        evaluate(control, tasks=["reach-v3"], episodes_per_task=1, workers=0, progress=False, sampling_steps=0)
 
     # --demonstration-seeds: the initial states a collected dataset's episodes started from, below the eval range
     dataset = tmp_path / "demos"

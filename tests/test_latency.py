@@ -130,7 +130,9 @@ def test_bench_latency_on_tiny_reports_four_consistent_paths(tmp_path):
     assert tuple(result["paths"]) == PATHS
     assert result["dtype"] == "fp32" and result["preset"] == "tiny" and result["threads"] == 1
     assert torch.get_num_threads() == threads_before  # the bench restores the caller's thread count
-    assert result["timed"]["euler_steps"] == 10 and result["timed"]["sampler_steps"] == 10
+    tiny = get_preset("tiny")
+    assert result["timed"]["euler_steps"] == tiny.action_head.sampling_steps == 3
+    assert result["timed"]["sampler_steps"] == tiny.generator.sampling_steps == 10
     expected_stages = {
         "enfold": ["preprocess", "encoder", "action_head"],
         "enfold-uncached": ["preprocess", "encoder", "action_head"],

@@ -27,7 +27,7 @@ import torch
 
 from .data.stats import Normalizer
 from .history import StateHistory
-from .models.config import check_noise_scale
+from .models.config import check_noise_scale, check_sampling_steps
 from .models.enfold import CONFIG_NAME, CONTROL, WEIGHTS_NAME, Enfold
 from .models.text_encoder import MemoTextEncoder
 from .processor import Processor
@@ -70,6 +70,7 @@ class ControlPolicy:
         clamp_actions: bool = True,
         seed: int = 0,
         noise_scale: float | None = None,
+        sampling_steps: int | None = None,
     ) -> None:
         config = model.config
         for key in (config.data.state_key, config.data.action_key):
@@ -85,6 +86,9 @@ class ControlPolicy:
         self.generator = torch.Generator().manual_seed(seed)
         # None: the export's own (action_head.noise_scale); a value here overrides it for this policy
         self.noise_scale = config.action_head.noise_scale if noise_scale is None else check_noise_scale(noise_scale)
+        # the Euler steps of the action flow per chunk (None: the export's action_head.sampling_steps)
+        self.sampling_steps = config.action_head.sampling_steps if sampling_steps is None else sampling_steps
+        check_sampling_steps(self.sampling_steps)
         self.action_bounds = self.processor.action_bounds
         self.history = StateHistory(config.temporal.state_history)  # this policy's own session (see `infer`)
         self.last_timing: ChunkTiming | None = None
@@ -97,6 +101,7 @@ class ControlPolicy:
         clamp_actions: bool = True,
         seed: int = 0,
         noise_scale: float | None = None,
+        sampling_steps: int | None = None,
     ) -> ControlPolicy:
         """Load RUN_DIR/control (or any directory holding the same three files), naming what is missing."""
         directory = Path(directory)
@@ -110,7 +115,7 @@ class ControlPolicy:
             raise FileNotFoundError(f"{directory} lacks {', '.join(missing)}{hint}")
         model = Enfold.from_pretrained(directory, components=CONTROL, device=device)
         normalizer = Normalizer.load(directory / NORM_STATS_NAME)
-        return cls(model, normalizer, str(directory), clamp_actions, seed, noise_scale)
+        return cls(model, normalizer, str(directory), clamp_actions, seed, noise_scale, sampling_steps)
 
     @property
     def clamp_actions(self) -> bool:
@@ -162,7 +167,7 @@ class ControlPolicy:
         state_t = torch.from_numpy(session.extend(self.processor.normalize_state(state)))
         noise = self.model.action_head.initial_noise(state_t.shape[0], self.generator, self.noise_scale)
         observation_t = {"views": views_t, "state": state_t}
-        chunk = self.model.act(observation_t, instruction, noise=noise, generator=self.generator)
+        chunk = self.model.act(observation_t, instruction, self.sampling_steps, noise, self.generator)
         chunk = chunk.float().cpu().numpy()
         model_ms = (time.perf_counter() - model_started) * 1e3
         actions = self.processor.actions(chunk)

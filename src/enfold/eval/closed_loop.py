@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..models.config import check_noise_scale
+from ..models.config import check_noise_scale, check_sampling_steps
 from ..policy import read_env_config
 from .pool import Fault
 from .report import EvalResult
@@ -245,6 +245,7 @@ def evaluate(
     faults: Sequence[Fault] = (),
     noise_scale: float | None = None,
     demonstration_seeds: bool = False,
+    sampling_steps: int | None = None,
 ) -> EvalResult:
     """Evaluate a control export closed-loop; results.json, results.md and videos go to ``output`` if given.
 
@@ -259,17 +260,20 @@ def evaluate(
     (`enfold.eval.resume`): an evaluation that was interrupted and is run again into the same output keeps its
     finished episodes and runs only the others; one with another checkpoint or settings is refused. ``faults`` are
     the tests' injected failures (`enfold.eval.pool.Fault`). ``noise_scale`` overrides the export's
-    `action_head.noise_scale` (the action flow's initial noise times this; 0: deterministic chunks).
+    `action_head.noise_scale` (the action flow's initial noise times this; 0: deterministic chunks), and
+    ``sampling_steps`` its `action_head.sampling_steps` (Euler steps per chunk: fewer is faster, coarser).
     ``demonstration_seeds`` allows seeds below the evaluation range: the initial states demonstrations were
     collected from, to measure how well a policy reproduces its own training episodes (a fit, not a score).
     """
     started = time.perf_counter()
     if noise_scale is not None:
         check_noise_scale(noise_scale)  # before loading anything
+    if sampling_steps is not None:
+        check_sampling_steps(sampling_steps)
     checkpoint = resolve_checkpoint(checkpoint)
-    policy = load_policy(checkpoint, device, noise_scale)
+    policy = load_policy(checkpoint, device, noise_scale, sampling_steps)
     config = policy.config
-    noise_scale = policy.noise_scale
+    noise_scale, sampling_steps = policy.noise_scale, policy.sampling_steps
     bench = _benchmark(env, config, checkpoint, max_episode_steps, env_config)
     if seeds is not None:
         seeds = {task: [int(s) for s in task_seeds] for task, task_seeds in seeds.items()}
@@ -313,6 +317,7 @@ def evaluate(
         device=device,
         video_dir=str(output_dir / "videos") if output_dir is not None and videos else None,
         noise_scale=noise_scale,
+        sampling_steps=sampling_steps,
     )
     jobs = [
         EpisodeJob(task, index, episode_seed, record_video=index < videos)
@@ -331,6 +336,7 @@ def evaluate(
             "videos_per_task": videos,
             "seeds": seeds,
             **({"noise_scale": noise_scale} if noise_scale != 1.0 else {}),  # earlier logs stay resumable
+            **({"sampling_steps": sampling_steps} if sampling_steps != config.action_head.sampling_steps else {}),
         }
         log = EpisodeLog(output_dir, identity)  # refuses an output holding another evaluation's episodes
     finished = dict(log.records) if log is not None else {}
@@ -366,6 +372,7 @@ def evaluate(
         "seeds": seeds,
         "replan": replan,
         "noise_scale": noise_scale,
+        "sampling_steps": sampling_steps,
         "horizon": horizon,
         "max_episode_steps": max_steps,
         "views": {v.name: [v.height, v.width] for v in config.views},
@@ -446,6 +453,7 @@ def _evaluate_and_print(args: argparse.Namespace, seeds: Mapping[str, Sequence[i
         episode_timeout_s=args.episode_timeout,
         noise_scale=args.noise_scale,
         demonstration_seeds=bool(args.demonstration_seeds),
+        sampling_steps=args.sampling_steps,
     )
     for task, s in result.per_task.items():
         rate = "n/a" if s.success_rate is None else f"{100 * s.success_rate:5.1f}%"
@@ -488,6 +496,12 @@ def add_command(sub: argparse._SubParsersAction) -> None:
         type=float,
         help="the action flow's initial noise times this, in [0, 1] (0: deterministic chunks; default: the "
         "export's action_head.noise_scale)",
+    )
+    parser.add_argument(
+        "--sampling-steps",
+        type=int,
+        help="Euler steps of the action flow per chunk (default: the export's action_head.sampling_steps; fewer "
+        "is faster)",
     )
     parser.add_argument("--workers", type=int, default=2, help="rollout processes (0: run in this process)")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help="episode seed = this + index within the task")

@@ -236,14 +236,17 @@ class RolloutSettings:
     device: str = "cpu"
     video_dir: str | None = None
     noise_scale: float | None = None  # the action flow's initial noise times this (None: the export's own)
+    sampling_steps: int | None = None  # Euler steps of the action flow per chunk (None: the export's own)
 
 
-def load_policy(checkpoint: str | Path, device: str = "cpu", noise_scale: float | None = None) -> Any:
+def load_policy(
+    checkpoint: str | Path, device: str = "cpu", noise_scale: float | None = None, sampling_steps: int | None = None
+) -> Any:
     """`ControlPolicy.load`, with the failure named as the checkpoint's."""
     from ..policy import ControlPolicy
 
     try:
-        return ControlPolicy.load(checkpoint, device=device, noise_scale=noise_scale)
+        return ControlPolicy.load(checkpoint, device=device, noise_scale=noise_scale, sampling_steps=sampling_steps)
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise EvalSetupError(f"cannot load the control export {checkpoint}: {err}") from err
 
@@ -322,7 +325,7 @@ def episode_runner(settings: RolloutSettings, worker: int | None) -> EpisodeRunn
     import torch
 
     torch.set_num_threads(1)
-    policy = load_policy(settings.checkpoint, settings.device, settings.noise_scale)
+    policy = load_policy(settings.checkpoint, settings.device, settings.noise_scale, settings.sampling_steps)
     warm_up(policy)
     return EpisodeRunner(policy, settings, worker)
 

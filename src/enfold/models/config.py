@@ -390,6 +390,13 @@ def check_noise_scale(value: float, what: str = "noise_scale") -> float:
     return value
 
 
+def check_sampling_steps(value: int, what: str = "sampling_steps") -> int:
+    """`value` if it is a valid number of Euler steps of a flow (an int >= 1); else a ValueError naming `what`."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{what} must be an integer >= 1, got {value!r}")
+    return value
+
+
 def _validate(config: EnfoldConfig) -> None:
     name = f"preset {config.name!r}"
     if not config.views:
@@ -473,6 +480,7 @@ def _validate(config: EnfoldConfig) -> None:
             f"{name}: action_head.z_position must be one of {Z_POSITIONS}, got {config.action_head.z_position!r}"
         )
     check_noise_scale(config.action_head.noise_scale, f"{name}: action_head.noise_scale")
+    check_sampling_steps(config.action_head.sampling_steps, f"{name}: action_head.sampling_steps")
     if not 0 < t.replan_steps <= t.action_horizon:
         raise ValueError(f"{name}: replan_steps must be in 1..{t.action_horizon}")
     if t.state_history < 1:
@@ -582,6 +590,10 @@ PRESETS: dict[str, EnfoldConfig] = {
             # Enfold 44.0% -> 47.7%, action-only 41.0% -> 50.7% (10 demonstrations per task leave the flow's
             # samples too spread to place a gripper on a 2 px target).
             noise_scale=0.0,
+            # From the mean path the flow is nearly straight: 3 Euler steps, not 10, on the same six exports of
+            # three demos, Enfold 53.3% -> 53.0%, action-only 55.0% -> 55.7% (1 and 5 steps tie too); a chunk costs
+            # half the time (README, "The demo's numbers").
+            sampling_steps=3,
         ),
         # The paper's future clip is 32 frames at LIBERO's 20 Hz, 1.6 s; MetaWorld steps at 80 Hz, so the same time is
         # 128 frames: at stride 16 the generator still sees 1 + 8 frames (measured +4 points for Enfold). Chunks of 16
