@@ -135,14 +135,14 @@ def test_noise_scale_zero_gives_one_chunk_per_observation_and_overrides_the_expo
     with pytest.raises(ValueError, match="noise_scale must be in"):
         dataclasses.replace(config, action_head=dataclasses.replace(dims, noise_scale=-0.1))
 
-    # fewer Euler steps of the flow: another chunk from the same start, the one the model's own sampler gives
-    few = ControlPolicy(tiny_model, normalizer, clamp_actions=False, sampling_steps=3)
-    assert (few.sampling_steps, policy.sampling_steps) == (3, tiny_model.config.action_head.sampling_steps)
+    # Euler steps other than the export's (3): another chunk from the same start, as the model's own sampler gives it
+    few = ControlPolicy(tiny_model, normalizer, clamp_actions=False, sampling_steps=1)
+    assert (few.sampling_steps, policy.sampling_steps) == (1, tiny_model.config.action_head.sampling_steps)
     coarse = few.infer(observation)
     assert np.abs(coarse - a).max() > 1e-4
     torch_views = {k: torch.from_numpy(v) for k, v in views.items()}
     state = torch.from_numpy(few.processor.normalize_state(observation["state"]))[None]
-    direct = tiny_model.act({"views": torch_views, "state": state}, "reach", num_steps=3)
+    direct = tiny_model.act({"views": torch_views, "state": state}, "reach", num_steps=1)
     np.testing.assert_allclose(coarse, few.processor.actions(direct.numpy())[0], atol=1e-5)
     for bad in (0, 2.5):
         with pytest.raises(ValueError, match="sampling_steps must be an integer >= 1"):
