@@ -509,7 +509,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="the whole method on the embedded MetaWorld MT10 benchmark, on a CPU")
     demo.add_argument("--output", default="runs/demo", help="the demo directory (finished stages are reused)")
     demo.add_argument(
-        "--budget", default="default", help="smoke, default (15-23 min, 2 cores), long (1-2 h), or a factor of default"
+        "--budget", default="default", help="smoke, default (15-29 min, 2 cores), long (1-2 h), or a factor of default"
     )
     demo.add_argument("--seed", type=int, default=0)
     _add_head_steps(demo)
