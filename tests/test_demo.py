@@ -63,6 +63,7 @@ def test_every_stage_ran_and_report_is_complete(demo):
         assert results["settings"]["checkpoint"] == str(output / run / "head" / "control")
     for task in BUDGETS["smoke"].tasks:
         assert f"| {task} |" in text
+    assert "the flow sampled from 0 (one chunk per observation) in 3 Euler steps" in text  # the tiny preset's
     # the budget's head tail reaches both joint runs (not the heads' own stage): their last step trained the head alone
     for run in RUNS:
         train = json.loads((output / run / "run_config.json").read_text())["train"]

@@ -619,7 +619,9 @@ def _chunking(settings: dict[str, Any]) -> str:
     """How the evaluation ran the action chunks, from its results.json settings."""
     noise = settings.get("noise_scale", 1.0)
     start = "from 0 (one chunk per observation)" if noise == 0 else f"from N(0, I) x {noise:g}"
-    return f"{settings['replan']} of each {settings['horizon']}-action chunk executed, the flow sampled {start}"
+    steps = settings.get("sampling_steps")  # None: an evaluation older than the record
+    euler = f" in {steps} Euler steps" if steps else ""
+    return f"{settings['replan']} of each {settings['horizon']}-action chunk executed, the flow sampled {start}{euler}"
 
 
 def _action_draws(output: Path) -> str:
