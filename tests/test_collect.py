@@ -147,8 +147,8 @@ def test_failed_demos_are_replaced_by_later_seeds_after_the_queued_rounds():
     push = SEEDS_PER_TASK  # push-v3 is MT10 task 1
     pool = _PoolFailingOn({1, 2, push, *range(push + 3, push + 100)})
     report, rollout = CollectionReport(output="unused"), (MetaWorldConfig(), 0.0)
-    rounds = [(task, _first_round(pool, task, 3, 0, rollout)) for task in ("reach-v3", "push-v3")]
-    assert pool.queued == [0, 1, 2, push, push + 1, push + 2]  # every task's first round queued before any is read
+    rounds = [(task, _first_round(pool, task, 3, 0, rollout)) for task in ("reach-v3", "push-v3")]  # collect, 2 tasks
+    assert pool.queued == [0, 1, 2, push, push + 1, push + 2]  # the next task's first round queued before any is read
     kept, attempts = _collect_task(pool, _Bar(), "reach-v3", 3, 0, rollout, report, rounds[0][1])
     assert [episode.seed for episode, _ in kept] == [0, 3, 4] and attempts == 5  # 1 and 2 failed; 3 and 4 replace them
     kept, attempts = _collect_task(pool, _Bar(), "push-v3", 3, 0, rollout, report, rounds[1][1])

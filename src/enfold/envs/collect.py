@@ -1,8 +1,8 @@
 """`enfold collect --benchmark metaworld-mt10`: scripted-expert demonstrations of MT10 as a LeRobot v3.0 dataset.
 
-Episodes are rolled out in worker processes (rendering is the cost), every task's first round queued at once so that
-the workers keep rolling while this process encodes the videos, and written in (task, seed) order, so the same
-arguments give the same dataset. Failed demonstrations are dropped, counted and replaced by the
+Episodes are rolled out in worker processes (rendering is the cost), the next task's first round queued before this
+process reads and encodes the current one's, so that the workers keep rolling meanwhile, and written in (task, seed)
+order, so the same arguments give the same dataset. Failed demonstrations are dropped, counted and replaced by the
 next seed. Seeds are recorded in meta/enfold_collection.json; evaluation draws from a disjoint range.
 """
 
@@ -127,8 +127,11 @@ def collect_metaworld(
             tqdm(total=demos_per_task * len(tasks), desc="collect MetaWorld", unit="demo") as bar,
         ):
             rollout = (env_config, action_noise)
-            first_rounds = [(task, _first_round(pool, task, demos_per_task, seed, rollout)) for task in tasks]
-            for task, first_round in first_rounds:
+            queued = _first_round(pool, tasks[0], demos_per_task, seed, rollout)
+            for index, task in enumerate(tasks):
+                first_round = queued
+                if index + 1 < len(tasks):  # one task ahead: enough to keep the workers busy, at most its results held
+                    queued = _first_round(pool, tasks[index + 1], demos_per_task, seed, rollout)
                 kept, attempts = _collect_task(pool, bar, task, demos_per_task, seed, rollout, report, first_round)
                 if kept and writer is None:
                     writer = LeRobotWriter(
