@@ -121,6 +121,7 @@ BUDGETS: dict[str, DemoBudget] = {
         train_steps=8000,  # Enfold ran at 2.3-3.2 steps/s here: 10,000 of both policies passed two hours
         batch_size=16,
         ema_decay=0.999,  # a ~1000-step average: over 8,000 steps it smooths the last eighth of the cosine schedule
+        head_tail=0.333,  # as the default: the last third trains the action head alone
         episodes_per_task=20,
     ),
 }
