@@ -171,3 +171,10 @@ def test_enfold_takes_the_demo_threads_back_once_the_lane_has_ended():
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_reproducible_demo_keeps_enfold_on_one_thread_after_the_lane():
+    lane = _FakeLane()
+    lane.alive = False  # the lane has ended, yet the count must not depend on when it did
+    assert _threads_back_after(lane, threads=2, reproducible=True) is None
+    assert _threads_back_after(lane, threads=2) is not None

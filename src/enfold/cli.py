@@ -232,7 +232,7 @@ def _study(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
-    run_demo(args.output, args.budget, seed=args.seed, head_steps=args.head_steps)
+    run_demo(args.output, args.budget, seed=args.seed, head_steps=args.head_steps, reproducible=args.reproducible)
     return 0
 
 
@@ -512,6 +512,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--budget", default="default", help="smoke, default (15-29 min, 2 cores), long (1-2 h), or a factor of default"
     )
     demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument(
+        "--reproducible",
+        action="store_true",
+        help="keep Enfold's training on one thread after the action-only lane ends, so that a rerun on this machine "
+        "exports the same weights, tensor for tensor (it otherwise takes two threads then, at a step that depends on "
+        "timing)",
+    )
     _add_head_steps(demo)
     demo.set_defaults(func=_demo)
 

@@ -231,18 +231,23 @@ def run_demo(
     progress: bool = True,
     say: Callable[[str], None] = print,
     head_steps: int | None = None,
+    reproducible: bool = False,
 ) -> Path:
     """Run (or finish) every stage under `output`; returns the path of report.md. `head_steps` adds (or, at 0,
-    removes) the action-head stage over each policy's frozen encoder."""
+    removes) the action-head stage over each policy's frozen encoder. `reproducible` keeps Enfold's training on
+    one torch thread after the action-only lane has ended (it otherwise widens then, at a step that depends on
+    timing, and two threads sum in another order), so that a rerun on the same machine exports the same weights."""
     from .io import lock_directory
 
     plan = with_head_stage(resolve_budget(budget), head_steps)
     output = Path(output)
     with lock_directory(output):  # one demo per output (a second is refused at once, naming the first)
-        return _run_demo(output, plan, seed, progress, say)
+        return _run_demo(output, plan, seed, progress, say, reproducible)
 
 
-def _run_demo(output: Path, plan: DemoBudget, seed: int, progress: bool, say: Callable[[str], None]) -> Path:
+def _run_demo(
+    output: Path, plan: DemoBudget, seed: int, progress: bool, say: Callable[[str], None], reproducible: bool = False
+) -> Path:
     from .envs.collect import collect_metaworld
 
     settings = output / "demo.json"
@@ -285,7 +290,7 @@ def _run_demo(output: Path, plan: DemoBudget, seed: int, progress: bool, say: Ca
 
         from .eval.rollout import torch_threads
 
-        widen = _threads_back_after(lane, threads=torch.get_num_threads())
+        widen = _threads_back_after(lane, threads=torch.get_num_threads(), reproducible=reproducible)
         with torch_threads(1) if lane else contextlib.nullcontext():
             log.run("vae", vae.is_dir, lambda: _train_vae(data, vae, plan, seed, progress), say)
             for name, dataset in (("cache", data), ("pool cache", pool if plan.pool_demos_per_task else None)):
@@ -385,9 +390,11 @@ def _lane_main(output: str, plan: DemoBudget, seed: int) -> None:
         _evaluate_stage(log, out, "action-only", plan, False, print, workers=0)  # in this process, its one thread
 
 
-def _threads_back_after(lane: Any, threads: int) -> Callable[[int], None] | None:
-    """A training hook (`train(before_step=...)`): once the lane's process has ended, `threads` torch threads."""
-    if lane is None:
+def _threads_back_after(lane: Any, threads: int, reproducible: bool = False) -> Callable[[int], None] | None:
+    """A training hook (`train(before_step=...)`): once the lane's process has ended, `threads` torch threads. None
+    (one thread throughout) without a lane or where the run must be `reproducible`: the lane ends at a step that
+    depends on timing, and two threads sum in another order than one."""
+    if lane is None or reproducible:
         return None
     widened = False
 
