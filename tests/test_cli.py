@@ -54,12 +54,16 @@ def test_demo_and_study_take_a_head_stage_from_the_command_line(monkeypatch, tmp
     monkeypatch.setattr(
         enfold.demo,
         "run_demo",
-        lambda output, budget, seed, head_steps, reproducible: seen.update(demo=head_steps, reproducible=reproducible),
+        lambda output, budget, seed, head_steps, reproducible, train_steps: seen.update(
+            demo=head_steps, reproducible=reproducible, train_steps=train_steps
+        ),
     )
     monkeypatch.setattr(enfold.study, "run_study", lambda output, plan, parallel: seen.update(study=plan.budget))
     assert main(["demo", "--output", str(tmp_path / "d"), "--head-steps", "700"]) == 0
     assert main(["study", "--study", "recipe", "--output", str(tmp_path / "s"), "--head-steps", "900"]) == 0
     assert (seen["demo"], seen["reproducible"]) == (700, False)
     assert main(["demo", "--output", str(tmp_path / "d"), "--reproducible"]) == 0
-    assert (seen["demo"], seen["reproducible"]) == (None, True)
+    assert (seen["demo"], seen["reproducible"], seen["train_steps"]) == (None, True, None)
+    assert main(["demo", "--output", str(tmp_path / "d"), "--budget", "long", "--train-steps", "12000"]) == 0
+    assert seen["train_steps"] == 12000
     assert (seen["study"].head_steps, seen["study"].name) == (900, "default+head900")

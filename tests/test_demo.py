@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -125,6 +126,18 @@ def test_budgets():
         resolve_budget("forever")
     with pytest.raises(ValueError, match="positive"):
         resolve_budget("-1")
+
+
+def test_train_steps_replace_the_budgets_and_name_the_plan():
+    from enfold.demo import with_train_steps
+
+    long = resolve_budget("long")
+    assert with_train_steps(long, None) is long and with_train_steps(long, long.train_steps) is long
+    more = with_train_steps(long, 12000)
+    assert (more.train_steps, more.name, more.head_tail) == (12000, "long+steps12000", long.head_tail)
+    assert dataclasses.replace(more, name=long.name, train_steps=long.train_steps) == long  # nothing else moved
+    with pytest.raises(ValueError, match="train_steps must be at least 1, got 0"):
+        with_train_steps(long, 0)
 
 
 def test_stage_log_says_how_a_reused_stage_finished(tmp_path):

@@ -232,7 +232,14 @@ def _study(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from .demo import run_demo
 
-    run_demo(args.output, args.budget, seed=args.seed, head_steps=args.head_steps, reproducible=args.reproducible)
+    run_demo(
+        args.output,
+        args.budget,
+        seed=args.seed,
+        head_steps=args.head_steps,
+        reproducible=args.reproducible,
+        train_steps=args.train_steps,
+    )
     return 0
 
 
@@ -518,6 +525,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="keep Enfold's training on one thread after the action-only lane ends, so that a rerun on this machine "
         "exports the same weights, tensor for tensor (it otherwise takes two threads then, at a step that depends on "
         "timing)",
+    )
+    demo.add_argument(
+        "--train-steps",
+        type=int,
+        help="training steps for each policy instead of the budget's (its head tail stays the same share of them)",
     )
     _add_head_steps(demo)
     demo.set_defaults(func=_demo)

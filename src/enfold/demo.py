@@ -118,7 +118,9 @@ BUDGETS: dict[str, DemoBudget] = {
         demos_per_task=30,
         vae_image_steps=1600,
         vae_batch_size=4,
-        train_steps=8000,  # Enfold ran at 2.3-3.2 steps/s here: 10,000 of both policies passed two hours
+        # Enfold ran at 2.3-3.2 steps/s here: 10,000 of both policies passed two hours; 12,000 with this tail took
+        # ~107 min and moved action-only +5.5 points, Enfold +1.0 (README, "The demo's numbers")
+        train_steps=8000,
         batch_size=16,
         ema_decay=0.999,  # a ~1000-step average: over 8,000 steps it smooths the last eighth of the cosine schedule
         head_tail=0.333,  # as the default: the last third trains the action head alone
@@ -152,6 +154,16 @@ def with_head_stage(plan: DemoBudget, head_steps: int | None) -> DemoBudget:
     if head_steps is None or head_steps == plan.head_steps:
         return plan
     return dataclasses.replace(plan, name=f"{plan.name}+head{head_steps}", head_steps=head_steps)
+
+
+def with_train_steps(plan: DemoBudget, train_steps: int | None) -> DemoBudget:
+    """`plan` with `train_steps` training steps for each policy (None: the budget's own); `head_tail` stays a share
+    of them. The name says so, as `with_head_stage`'s does."""
+    if train_steps is not None and train_steps < 1:
+        raise ValueError(f"train_steps must be at least 1, got {train_steps}")
+    if train_steps is None or train_steps == plan.train_steps:
+        return plan
+    return dataclasses.replace(plan, name=f"{plan.name}+steps{train_steps}", train_steps=train_steps)
 
 
 def stage_seconds(entry: dict[str, Any]) -> str:
@@ -232,14 +244,16 @@ def run_demo(
     say: Callable[[str], None] = print,
     head_steps: int | None = None,
     reproducible: bool = False,
+    train_steps: int | None = None,
 ) -> Path:
     """Run (or finish) every stage under `output`; returns the path of report.md. `head_steps` adds (or, at 0,
-    removes) the action-head stage over each policy's frozen encoder. `reproducible` keeps Enfold's training on
-    one torch thread after the action-only lane has ended (it otherwise widens then, at a step that depends on
-    timing, and two threads sum in another order), so that a rerun on the same machine exports the same weights."""
+    removes) the action-head stage over each policy's frozen encoder; `train_steps` replaces the budget's.
+    `reproducible` keeps Enfold's training on one torch thread after the action-only lane has ended (it otherwise
+    widens then, at a step that depends on timing, and two threads sum in another order), so that a rerun on the
+    same machine exports the same weights."""
     from .io import lock_directory
 
-    plan = with_head_stage(resolve_budget(budget), head_steps)
+    plan = with_head_stage(with_train_steps(resolve_budget(budget), train_steps), head_steps)
     output = Path(output)
     with lock_directory(output):  # one demo per output (a second is refused at once, naming the first)
         return _run_demo(output, plan, seed, progress, say, reproducible)

@@ -279,6 +279,8 @@ def train(cfg: TrainConfig, before_step: Callable[[int], None] | None = None) ->
             env_config = records[0] if all(r == records[0] for r in records) else None  # simulators differ: none
             control = export_control(run.run_dir, unwrapped, run.normalizer, ema, env_config, state_dict=weights)
     run.accelerator.wait_for_everyone()
+    if run.accelerator.num_processes > 1:  # destroy the process group now: left to exit, a rank once aborted
+        run.accelerator.end_training()  # ("terminate called without an active exception") after a finished run
     wall = time.perf_counter() - clock["started"]
     tail_from = run.tail_from if run.tail_from < run.total_steps else None
     return TrainResult(
