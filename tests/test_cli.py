@@ -67,3 +67,5 @@ def test_demo_and_study_take_a_head_stage_from_the_command_line(monkeypatch, tmp
     assert main(["demo", "--output", str(tmp_path / "d"), "--budget", "long", "--train-steps", "12000"]) == 0
     assert seen["train_steps"] == 12000
     assert (seen["study"].head_steps, seen["study"].name) == (900, "default+head900")
+    assert main(["study", "--study", "recipe", "--output", str(tmp_path / "s"), "--train-steps", "600"]) == 0
+    assert (seen["study"].train_steps, seen["study"].name) == (600, "default+steps600")

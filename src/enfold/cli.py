@@ -224,6 +224,7 @@ def _study(args: argparse.Namespace) -> int:
         video_per_task=args.videos_per_task,
         video_ratio=args.video_ratio,
         head_steps=args.head_steps,
+        train_steps=args.train_steps,
     )
     run_study(args.output, plan, parallel=args.parallel)
     return 0
@@ -248,6 +249,14 @@ def _plot_run(args: argparse.Namespace) -> int:
 
     print(plot_run(args.run_dir, args.output))
     return 0
+
+
+def _add_train_steps(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--train-steps",
+        type=int,
+        help="training steps for each policy instead of the budget's (its head tail stays the same share of them)",
+    )
 
 
 def _add_head_steps(parser: argparse.ArgumentParser) -> None:
@@ -526,11 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
         "exports the same weights, tensor for tensor (it otherwise takes two threads then, at a step that depends on "
         "timing)",
     )
-    demo.add_argument(
-        "--train-steps",
-        type=int,
-        help="training steps for each policy instead of the budget's (its head tail stays the same share of them)",
-    )
+    _add_train_steps(demo)
     _add_head_steps(demo)
     demo.set_defaults(func=_demo)
 
@@ -541,6 +546,7 @@ def build_parser() -> argparse.ArgumentParser:
     study.add_argument("--output", default="runs/study", help="the study directory (finished stages are reused)")
     study.add_argument("--budget", default="default", help="smoke, default, long, or a factor of default (as the demo)")
     study.add_argument("--seeds", type=int, help="training seeds per run (default 3; smoke 2)")
+    _add_train_steps(study)
     _add_head_steps(study)
     study.add_argument(
         "--parallel", type=int, default=1, help="training runs side by side, one torch thread each (2 on 2 cores)"

@@ -43,6 +43,7 @@ from .demo import (
     stolen,
     train_head,
     with_head_stage,
+    with_train_steps,
 )
 from .eval.compare import paired_bootstrap, success_rows
 from .eval.report import EvalResult
@@ -114,6 +115,7 @@ def study_plan(
     video_per_task: int | None = None,
     video_ratio: float | None = None,
     head_steps: int | None = None,
+    train_steps: int | None = None,
 ) -> StudyPlan:
     """The plan of `enfold study --study KIND --budget B [--seeds N]` (smoke: 2 seeds, minutes, for tests).
 
@@ -137,7 +139,7 @@ def study_plan(
         raise ValueError(f"video_ratio must be in (0, 1), got {given['video_ratio']}")
     plan = resolve_budget(budget)
     smoke = plan.name == "smoke"
-    plan = with_head_stage(plan, head_steps)
+    plan = with_head_stage(with_train_steps(plan, train_steps), head_steps)
     if smoke:  # a study trains and evaluates many runs: one task keeps the smoke study to a minute or two
         plan = dataclasses.replace(plan, tasks=plan.tasks[:1])
     if seeds is None:
