@@ -54,8 +54,8 @@ def test_demo_and_study_take_a_head_stage_from_the_command_line(monkeypatch, tmp
     monkeypatch.setattr(
         enfold.demo,
         "run_demo",
-        lambda output, budget, seed, head_steps, reproducible, train_steps: seen.update(
-            demo=head_steps, reproducible=reproducible, train_steps=train_steps
+        lambda output, budget, seed, head_steps, reproducible, train_steps, task_demos: seen.update(
+            demo=head_steps, reproducible=reproducible, train_steps=train_steps, task_demos=task_demos
         ),
     )
     monkeypatch.setattr(enfold.study, "run_study", lambda output, plan, parallel: seen.update(study=plan.budget))
@@ -65,7 +65,10 @@ def test_demo_and_study_take_a_head_stage_from_the_command_line(monkeypatch, tmp
     assert main(["demo", "--output", str(tmp_path / "d"), "--reproducible"]) == 0
     assert (seen["demo"], seen["reproducible"], seen["train_steps"]) == (None, True, None)
     assert main(["demo", "--output", str(tmp_path / "d"), "--budget", "long", "--train-steps", "12000"]) == 0
-    assert seen["train_steps"] == 12000
+    assert seen["train_steps"] == 12000 and seen["task_demos"] == {}
+    assert main(["demo", "--output", str(tmp_path / "d"), "--task-demos", "push-v3=80", "reach-v3=60"]) == 0
+    assert seen["task_demos"] == {"push-v3": 80, "reach-v3": 60}
+    assert main(["demo", "--output", str(tmp_path / "d"), "--task-demos", "push-v3:80"]) == 2  # named in the error
     assert (seen["study"].head_steps, seen["study"].name) == (900, "default+head900")
     assert main(["study", "--study", "recipe", "--output", str(tmp_path / "s"), "--train-steps", "600"]) == 0
     assert (seen["study"].train_steps, seen["study"].name) == (600, "default+steps600")

@@ -85,6 +85,26 @@ def test_collect_writes_a_lerobot_dataset_of_expert_demos(tmp_path, capsys):
     assert "already exists" in capsys.readouterr().err
 
 
+def test_task_demos_give_named_tasks_their_own_number(tmp_path, capsys):
+    out = tmp_path / "mt"
+    assert main(["collect", "--output", str(out), "--tasks", "reach-v3", "button-press-topdown-v3",
+                 "--demos-per-task", "1", "--task-demos", "button-press-topdown-v3=2", "--workers", "1",
+                 "--resolution", "48", "64"]) == 0  # fmt: skip
+    sidecar = json.loads((out / "meta/enfold_collection.json").read_text())
+    button = 6 * SEEDS_PER_TASK  # the task's seeds start where they would with one number for all
+    assert [e["seed"] for e in sidecar["episodes"]] == [0, button, button + 1]
+    assert {task: n["kept"] for task, n in sidecar["per_task"].items()} == {"reach-v3": 1, "button-press-topdown-v3": 2}
+    assert LeRobotDataset(out).num_episodes == 3
+    for words, message in (
+        (["--task-demos", "push-v3=2"], "names tasks ['push-v3'] that are not collected"),
+        (["--task-demos", "reach-v3=0"], "at least 1 demonstration"),
+        (["--task-demos", "reach-v3"], "--task-demos takes TASK=N words (e.g. push-v3=80), got 'reach-v3'"),
+    ):
+        assert main(["collect", "--output", str(tmp_path / "bad"), "--tasks", "reach-v3", *words]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
 def test_killed_collect_leaves_a_marked_incomplete_directory(tmp_path):
     out = tmp_path / "mt"
     command = [

@@ -140,6 +140,24 @@ def test_train_steps_replace_the_budgets_and_name_the_plan():
         with_train_steps(long, 0)
 
 
+def test_task_demos_give_tasks_their_own_number_and_name_the_plan():
+    from enfold.demo import _demonstrations, with_task_demos
+
+    long = resolve_budget("long")
+    assert with_task_demos(long, None) is long and with_task_demos(long, {}) is long
+    more = with_task_demos(long, {"push-v3": 80, "reach-v3": 60})
+    assert more.task_demos == (("push-v3", 80), ("reach-v3", 60)) and more.name == "long+demos-push80+reach60"
+    assert dataclasses.replace(more, name=long.name, task_demos=()) == long  # nothing else moved
+    assert with_task_demos(more, {"push-v3": 80}) is more  # already so
+    settings = json.loads(json.dumps(dataclasses.asdict(more)))  # as demo.json holds it
+    assert _demonstrations(settings) == "30 demonstrations per task (push-v3: 80, reach-v3: 60)"
+    assert _demonstrations(json.loads(json.dumps(dataclasses.asdict(long)))) == "30 demonstrations per task"
+    with pytest.raises(ValueError, match=r"names tasks \['door-lock-v3'\] that are not collected"):
+        with_task_demos(long, {"door-lock-v3": 5})  # not one of MT10's
+    with pytest.raises(ValueError, match="at least 1 demonstration"):
+        with_task_demos(resolve_budget("smoke"), {"reach-v3": 0})
+
+
 def test_stage_log_says_how_a_reused_stage_finished(tmp_path):
     from enfold.demo import _StageLog, stage_seconds
 

@@ -110,6 +110,17 @@ def _convert(args: argparse.Namespace) -> int:
     return 0
 
 
+def task_counts(assignments: list[str], flag: str) -> dict[str, int]:
+    """TASK=N words of a flag as {task: N}; a word of another form is an error naming it."""
+    counts = {}
+    for word in assignments:
+        task, sep, number = word.partition("=")
+        if not sep or not task or not number.strip().isdigit():
+            raise ValueError(f"{flag} takes TASK=N words (e.g. push-v3=80), got {word!r}")
+        counts[task] = int(number)
+    return counts
+
+
 def _given(args: argparse.Namespace, *names: str) -> dict:
     """The named options the user set (None: unset), so the library's defaults stay the only defaults."""
     return {name: getattr(args, name) for name in names if getattr(args, name) is not None}
@@ -131,6 +142,7 @@ def _collect(args: argparse.Namespace) -> int:
             args.output,
             demos_per_task=args.demos_per_task,
             tasks=args.tasks,
+            task_demos=task_counts(args.task_demos, "--task-demos"),
             views=tuple(args.views),
             image_size=tuple(args.resolution),
             max_episode_steps=args.max_steps,
@@ -240,6 +252,7 @@ def _demo(args: argparse.Namespace) -> int:
         head_steps=args.head_steps,
         reproducible=args.reproducible,
         train_steps=args.train_steps,
+        task_demos=task_counts(args.task_demos, "--task-demos"),
     )
     return 0
 
@@ -368,6 +381,13 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--benchmark", default="metaworld-mt10", choices=["metaworld-mt10"])
     collect.add_argument("--output", required=True, help="the dataset directory to create")
     collect.add_argument("--demos-per-task", type=int, default=10)
+    collect.add_argument(
+        "--task-demos",
+        nargs="+",
+        default=[],
+        metavar="TASK=N",
+        help="another number of demonstrations for these tasks, e.g. push-v3=80 (the others: --demos-per-task)",
+    )
     collect.add_argument(
         "--tasks", nargs="+", help="MetaWorld v3 tasks (default: the ten of MT10; any of the 50 with a scripted expert)"
     )
@@ -537,6 +557,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_train_steps(demo)
     _add_head_steps(demo)
+    demo.add_argument(
+        "--task-demos",
+        nargs="+",
+        default=[],
+        metavar="TASK=N",
+        help="these tasks collect N demonstrations instead of the budget's number, e.g. push-v3=80",
+    )
     demo.set_defaults(func=_demo)
 
     study = sub.add_parser(

@@ -31,7 +31,7 @@ import dataclasses
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -53,6 +53,7 @@ class DemoBudget:
     name: str
     tasks: tuple[str, ...] | None = None  # None: all ten MT10 tasks
     demos_per_task: int = 10
+    task_demos: tuple[tuple[str, int], ...] = ()  # (task, n): these tasks get n demonstrations instead
     action_noise: float = 0.0  # the demonstrations' executed hand motion + this noise, the expert's action the label
     pool_demos_per_task: int = 0  # expert videos of other seeds for the teacher (their actions are never read)
     vae_image_steps: int = 300
@@ -115,6 +116,8 @@ BUDGETS: dict[str, DemoBudget] = {
     "default": DemoBudget(name="default", vae_image_steps=600, vae_batch_size=4, train_steps=1800, head_tail=0.333),
     "long": DemoBudget(
         name="long",
+        # 50 more of each hard task (reach, push, pick-place, peg-insert-side; other seeds) lifted action-only +10 and
+        # Enfold +4 at 8,000 steps (README, "The demo's numbers"); `--task-demos` makes such data, not yet measured
         demos_per_task=30,
         vae_image_steps=1600,
         vae_batch_size=4,
@@ -164,6 +167,22 @@ def with_train_steps(plan: DemoBudget, train_steps: int | None) -> DemoBudget:
     if train_steps is None or train_steps == plan.train_steps:
         return plan
     return dataclasses.replace(plan, name=f"{plan.name}+steps{train_steps}", train_steps=train_steps)
+
+
+def with_task_demos(plan: DemoBudget, task_demos: Mapping[str, int] | None) -> DemoBudget:
+    """`plan` with these tasks' own numbers of demonstrations (the others keep `demos_per_task`); the name lists
+    them, as `with_train_steps`'s does, so that an output of other data is refused."""
+    if not task_demos:
+        return plan
+    from .envs.collect import demo_counts
+    from .envs.metaworld import MT10_TASKS
+
+    counts = tuple(sorted({**dict(plan.task_demos), **dict(task_demos)}.items()))
+    demo_counts(plan.tasks or MT10_TASKS, plan.demos_per_task, dict(counts))  # unknown tasks, counts below 1
+    if counts == plan.task_demos:
+        return plan
+    named = "+".join(f"{task.removesuffix('-v3')}{n}" for task, n in sorted(task_demos.items()))
+    return dataclasses.replace(plan, name=f"{plan.name}+demos-{named}", task_demos=counts)
 
 
 def stage_seconds(entry: dict[str, Any]) -> str:
@@ -245,15 +264,18 @@ def run_demo(
     head_steps: int | None = None,
     reproducible: bool = False,
     train_steps: int | None = None,
+    task_demos: Mapping[str, int] | None = None,
 ) -> Path:
     """Run (or finish) every stage under `output`; returns the path of report.md. `head_steps` adds (or, at 0,
-    removes) the action-head stage over each policy's frozen encoder; `train_steps` replaces the budget's.
+    removes) the action-head stage over each policy's frozen encoder; `train_steps` replaces the budget's;
+    `task_demos` gives tasks their own numbers of demonstrations.
     `reproducible` keeps Enfold's training on one torch thread after the action-only lane has ended (it otherwise
     widens then, at a step that depends on timing, and two threads sum in another order), so that a rerun on the
     same machine exports the same weights."""
     from .io import lock_directory
 
-    plan = with_head_stage(with_train_steps(resolve_budget(budget), train_steps), head_steps)
+    plan = with_task_demos(with_train_steps(resolve_budget(budget), train_steps), task_demos)
+    plan = with_head_stage(plan, head_steps)
     output = Path(output)
     with lock_directory(output):  # one demo per output (a second is refused at once, naming the first)
         return _run_demo(output, plan, seed, progress, say, reproducible)
@@ -286,6 +308,7 @@ def _run_demo(
             directory,
             demos_per_task=demos,
             tasks=plan.tasks,
+            task_demos=dict(plan.task_demos) if actions else None,  # the pool keeps one number for every task
             seed=seed + offset,
             workers=plan.workers,
             actions=actions,
@@ -646,6 +669,13 @@ def _chunking(settings: dict[str, Any]) -> str:
     return f"{settings['replan']} of each {settings['horizon']}-action chunk executed, the flow sampled {start}{euler}"
 
 
+def _demonstrations(budget: dict[str, Any]) -> str:
+    """ "30 demonstrations per task" and, where some tasks have their own number, which."""
+    text = f"{budget['demos_per_task']} demonstrations per task"
+    own = budget.get("task_demos") or []
+    return text + (f" ({', '.join(f'{task}: {n}' for task, n in own)})" if own else "")
+
+
 def _action_draws(output: Path) -> str:
     """The action loss's flow draws per training window, from the Enfold export's config (an export older than the
     field reads its default, which is what it trained with)."""
@@ -688,7 +718,7 @@ def write_report(output: str | Path) -> Path:
             "those heads are the policies evaluated"
         )
     lines += [
-        f"Budget `{budget['name']}`, seed {settings['seed']}: {budget['demos_per_task']} demonstrations per task, "
+        f"Budget `{budget['name']}`, seed {settings['seed']}: {_demonstrations(budget)}, "
         f"{budget['train_steps']} training steps of batch {budget['batch_size']} (lr {budget['learning_rate']:g}, "
         f"{ema}, {_action_draws(output)}) for each policy, {teacher}; {budget['episodes_per_task']} evaluation "
         f"episodes per task, the same seeds for both policies, {_chunking(results[RUNS[0]]['settings'])}.",

@@ -187,11 +187,14 @@ def _run_study(output: Path, plan: StudyPlan, progress: bool, say: Callable[[str
     grown = f" (was {earlier['seeds']}: its runs are reused)" if earlier["seeds"] != plan.seeds else ""
     say(f"enfold study {plan.kind}: budget {budget.name!r}, {plan.seeds} training seeds{grown} -> {output}")
 
-    def collect(directory: Path, demos: int, offset: int, actions: bool = True) -> Callable[[], Any]:
+    def collect(
+        directory: Path, demos: int, offset: int, actions: bool = True, task_demos: Any = None
+    ) -> Callable[[], Any]:
         return lambda: collect_metaworld(
             directory,
             demos_per_task=demos,
             tasks=budget.tasks,
+            task_demos=task_demos,
             seed=offset,
             workers=budget.workers,
             actions=actions,
@@ -200,7 +203,8 @@ def _run_study(output: Path, plan: StudyPlan, progress: bool, say: Callable[[str
 
     data, vae = output / "data", output / "vae"
     labelled = plan.labelled_per_task or budget.demos_per_task
-    log.run("collect", data.is_dir, collect(data, labelled, 0), say)
+    own = None if plan.labelled_per_task else dict(budget.task_demos)  # --labelled-per-task: one number for all
+    log.run("collect", data.is_dir, collect(data, labelled, 0, task_demos=own), say)
     if plan.kind == "ablation":
         log.run("heldout", (output / "heldout").is_dir, collect(output / "heldout", 1, HELDOUT_SEED_OFFSET), say)
     elif plan.kind == "scarce-labels":

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import multiprocessing
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -61,6 +61,7 @@ def collect_metaworld(
     demos_per_task: int = 10,
     tasks: Sequence[str] | None = None,
     views: Sequence[str] = ("scene", "gripper"),
+    task_demos: Mapping[str, int] | None = None,
     image_size: tuple[int, int] = (64, 64),
     max_episode_steps: int = 300,
     seed: int = 0,
@@ -84,7 +85,9 @@ def collect_metaworld(
     recorded in meta/enfold_collection.json, from which training copies them to the control export for evaluation.
     ``actions=False`` leaves the action feature out: a pool of action-free video (`enfold train --video-dataset`).
     ``action_noise`` > 0 perturbs the executed hand motion while recording the expert's action (`rollout_expert`);
-    a noisy demonstration that fails is dropped and replaced like any other."""
+    a noisy demonstration that fails is dropped and replaced like any other. ``task_demos`` gives some tasks
+    another number of demonstrations than ``demos_per_task`` (task i's seeds stay i * SEEDS_PER_TASK + seed + k,
+    so a task's first n demonstrations are the same whatever its count)."""
     tasks = list(tasks or MT10_TASKS)
     unknown = [t for t in tasks if t not in ALL_TASKS]
     if unknown:
@@ -94,8 +97,9 @@ def collect_metaworld(
         )
     if demos_per_task < 1:
         raise ValueError("demos_per_task must be at least 1")
+    counts = demo_counts(tasks, demos_per_task, task_demos)
     check_action_noise(action_noise)  # before any worker starts
-    if not 0 <= seed < SEEDS_PER_TASK - MAX_ATTEMPTS_FACTOR * demos_per_task:
+    if not 0 <= seed < SEEDS_PER_TASK - MAX_ATTEMPTS_FACTOR * max(counts.values()):
         raise ValueError(f"seed must leave room in [0, {SEEDS_PER_TASK}) for the task's attempts")
     height, width = image_size
     env_config = MetaWorldConfig(
@@ -124,15 +128,15 @@ def collect_metaworld(
     try:
         with (
             context.Pool(workers) as pool,
-            tqdm(total=demos_per_task * len(tasks), desc="collect MetaWorld", unit="demo") as bar,
+            tqdm(total=sum(counts.values()), desc="collect MetaWorld", unit="demo") as bar,
         ):
             rollout = (env_config, action_noise)
-            queued = _first_round(pool, tasks[0], demos_per_task, seed, rollout)
+            queued = _first_round(pool, tasks[0], counts[tasks[0]], seed, rollout)
             for index, task in enumerate(tasks):
                 first_round = queued
                 if index + 1 < len(tasks):  # one task ahead: enough to keep the workers busy, at most its results held
-                    queued = _first_round(pool, tasks[index + 1], demos_per_task, seed, rollout)
-                kept, attempts = _collect_task(pool, bar, task, demos_per_task, seed, rollout, report, first_round)
+                    queued = _first_round(pool, tasks[index + 1], counts[tasks[index + 1]], seed, rollout)
+                kept, attempts = _collect_task(pool, bar, task, counts[task], seed, rollout, report, first_round)
                 if kept and writer is None:
                     writer = LeRobotWriter(
                         output,
@@ -182,6 +186,18 @@ def collect_metaworld(
     }
     writer.finalize(extra_meta={"enfold_collection.json": sidecar})
     return report
+
+
+def demo_counts(tasks: Sequence[str], demos_per_task: int, task_demos: Mapping[str, int] | None) -> dict[str, int]:
+    """Demonstrations to collect per task: ``demos_per_task``, or a task's own number in ``task_demos``."""
+    task_demos = dict(task_demos or {})
+    stray = sorted(set(task_demos) - set(tasks))
+    if stray:
+        raise ValueError(f"task_demos names tasks {stray} that are not collected (tasks: {list(tasks)})")
+    low = {task: n for task, n in task_demos.items() if not isinstance(n, int) or n < 1}
+    if low:
+        raise ValueError(f"task_demos must give each task at least 1 demonstration, got {low}")
+    return {task: task_demos.get(task, demos_per_task) for task in tasks}
 
 
 def _first_seed(task: str, seed: int) -> int:
