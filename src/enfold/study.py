@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -188,7 +188,7 @@ def _run_study(output: Path, plan: StudyPlan, progress: bool, say: Callable[[str
     say(f"enfold study {plan.kind}: budget {budget.name!r}, {plan.seeds} training seeds{grown} -> {output}")
 
     def collect(
-        directory: Path, demos: int, offset: int, actions: bool = True, task_demos: Any = None
+        directory: Path, demos: int, offset: int, actions: bool = True, task_demos: Mapping[str, int] | None = None
     ) -> Callable[[], Any]:
         return lambda: collect_metaworld(
             directory,

@@ -61,7 +61,6 @@ def collect_metaworld(
     demos_per_task: int = 10,
     tasks: Sequence[str] | None = None,
     views: Sequence[str] = ("scene", "gripper"),
-    task_demos: Mapping[str, int] | None = None,
     image_size: tuple[int, int] = (64, 64),
     max_episode_steps: int = 300,
     seed: int = 0,
@@ -77,6 +76,7 @@ def collect_metaworld(
     action_repeat: int = 1,
     actions: bool = True,
     action_noise: float = 0.0,
+    task_demos: Mapping[str, int] | None = None,
 ) -> CollectionReport:
     """``crf``/``pix_fmt`` default to lossless H.264: evaluation feeds the policy raw renders, so training frames
     that keep the 1-3 pixel targets are the same images (LeRobot's crf 30 4:2:0 loses them at 64x64); the files stay
