@@ -117,7 +117,7 @@ BUDGETS: dict[str, DemoBudget] = {
     "long": DemoBudget(
         name="long",
         # 50 more of each hard task (reach, push, pick-place, peg-insert-side; other seeds) lifted action-only +10 and
-        # Enfold +4 at 8,000 steps (README, "The demo's numbers"); `--task-demos` makes such data, not yet measured
+        # Enfold about +1 over two seeds at 8,000 steps (README, "The demo's numbers"); `--task-demos` makes such data
         demos_per_task=30,
         vae_image_steps=1600,
         vae_batch_size=4,
