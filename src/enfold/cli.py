@@ -272,6 +272,16 @@ def _add_train_steps(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_task_demos(parser: argparse.ArgumentParser, others: str) -> None:
+    parser.add_argument(
+        "--task-demos",
+        nargs="+",
+        default=[],
+        metavar="TASK=N",
+        help=f"another number of demonstrations for these tasks, e.g. push-v3=80 ({others})",
+    )
+
+
 def _add_head_steps(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--head-steps",
@@ -381,13 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--benchmark", default="metaworld-mt10", choices=["metaworld-mt10"])
     collect.add_argument("--output", required=True, help="the dataset directory to create")
     collect.add_argument("--demos-per-task", type=int, default=10)
-    collect.add_argument(
-        "--task-demos",
-        nargs="+",
-        default=[],
-        metavar="TASK=N",
-        help="another number of demonstrations for these tasks, e.g. push-v3=80 (the others: --demos-per-task)",
-    )
+    _add_task_demos(collect, "the others: --demos-per-task")
     collect.add_argument(
         "--tasks", nargs="+", help="MetaWorld v3 tasks (default: the ten of MT10; any of the 50 with a scripted expert)"
     )
@@ -557,13 +561,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_train_steps(demo)
     _add_head_steps(demo)
-    demo.add_argument(
-        "--task-demos",
-        nargs="+",
-        default=[],
-        metavar="TASK=N",
-        help="these tasks collect N demonstrations instead of the budget's number, e.g. push-v3=80",
-    )
+    _add_task_demos(demo, "the others: the budget's number")
     demo.set_defaults(func=_demo)
 
     study = sub.add_parser(
