@@ -143,15 +143,20 @@ def test_train_steps_replace_the_budgets_and_name_the_plan():
 def test_task_demos_give_tasks_their_own_number_and_name_the_plan():
     from enfold.demo import _demonstrations, with_task_demos
 
-    long = resolve_budget("long")
-    assert with_task_demos(long, None) is long and with_task_demos(long, {}) is long
-    more = with_task_demos(long, {"push-v3": 80, "reach-v3": 60})
-    assert more.task_demos == (("push-v3", 80), ("reach-v3", 60)) and more.name == "long+demos-push80+reach60"
-    assert dataclasses.replace(more, name=long.name, task_demos=()) == long  # nothing else moved
+    plan = resolve_budget("default")
+    assert with_task_demos(plan, None) is plan and with_task_demos(plan, {}) is plan
+    more = with_task_demos(plan, {"push-v3": 80, "reach-v3": 60})
+    assert more.task_demos == (("push-v3", 80), ("reach-v3", 60)) and more.name == "default+demos-push80+reach60"
+    assert dataclasses.replace(more, name=plan.name, task_demos=()) == plan  # nothing else moved
     assert with_task_demos(more, {"push-v3": 80}) is more  # already so
     settings = json.loads(json.dumps(dataclasses.asdict(more)))  # as demo.json holds it
-    assert _demonstrations(settings) == "30 demonstrations per task (push-v3: 80, reach-v3: 60)"
-    assert _demonstrations(json.loads(json.dumps(dataclasses.asdict(long)))) == "30 demonstrations per task"
+    assert _demonstrations(settings) == "10 demonstrations per task (push-v3: 80, reach-v3: 60)"
+    assert _demonstrations(json.loads(json.dumps(dataclasses.asdict(plan)))) == "10 demonstrations per task"
+    long = resolve_budget("long")  # the four hard tasks at 80 (README, "The demo's numbers")
+    assert dict(long.task_demos) == {t: 80 for t in ("reach-v3", "push-v3", "pick-place-v3", "peg-insert-side-v3")}
+    assert with_task_demos(long, {"push-v3": 80}) is long
+    fewer = with_task_demos(long, {"reach-v3": 30})  # the others keep the budget's own numbers
+    assert dict(fewer.task_demos)["reach-v3"] == 30 and dict(fewer.task_demos)["push-v3"] == 80
     with pytest.raises(ValueError, match=r"names tasks \['door-lock-v3'\] that are not collected"):
         with_task_demos(long, {"door-lock-v3": 5})  # not one of MT10's
     with pytest.raises(ValueError, match="at least 1 demonstration"):

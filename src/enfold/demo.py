@@ -116,9 +116,10 @@ BUDGETS: dict[str, DemoBudget] = {
     "default": DemoBudget(name="default", vae_image_steps=600, vae_batch_size=4, train_steps=1800, head_tail=0.333),
     "long": DemoBudget(
         name="long",
-        # 50 more of each hard task (reach, push, pick-place, peg-insert-side; other seeds) lifted action-only +10 and
-        # Enfold about +1 over two seeds at 8,000 steps (README, "The demo's numbers"); `--task-demos` makes such data
         demos_per_task=30,
+        # 80 of each hard task: Enfold 75.0% in this budget's own run and 75.0 / 69.5% (two seeds) in a hand run on
+        # other seeds, against 71.0% at 30; action-only 69.0% and 78.5%, against 68.5% (README, "The demo's numbers")
+        task_demos=(("peg-insert-side-v3", 80), ("pick-place-v3", 80), ("push-v3", 80), ("reach-v3", 80)),
         vae_image_steps=1600,
         vae_batch_size=4,
         # Enfold ran at 2.3-3.2 steps/s here: 10,000 of both policies passed two hours; 12,000 with this tail took
