@@ -151,7 +151,32 @@ def test_bad_arguments(dataset, tmp_path):
         train_vae(dataset, tmp_path / "vae", image_steps=-1, **FAST)
     with pytest.raises(ValueError, match="unknown preset"):
         train_vae(dataset, tmp_path / "vae", preset="nope", steps=1, **FAST)
+    with pytest.raises(ValueError, match="hard_pixel_fraction in \\(0, 1\\]"):
+        train_vae(dataset, tmp_path / "vae", hard_pixel_weight=1.0, hard_pixel_fraction=0.0, **FAST)
+    with pytest.raises(ValueError, match="hard_pixel_weight must be >= 0"):
+        train_vae(dataset, tmp_path / "vae", hard_pixel_weight=-1.0, **FAST)
     assert not (tmp_path / "vae").exists() and not (tmp_path / "vae.incomplete").exists()
+
+
+def test_hard_pixel_error_is_the_mean_of_each_clips_worst_pixels():
+    error = torch.zeros(2, 3, 1, 10, 10)
+    error[0, :, 0, 0, :2] = 1.0  # clip 0: two bad pixels (3 per pixel, over colour)
+    error[1, 0, 0, 5, 5] = 3.0  # clip 1: one bad pixel in one channel
+    # the worst 2% = 2 pixels per clip: clip 0 -> (3 + 3) / 2 / 3 = 1, clip 1 -> (3 + 0) / 2 / 3 = 0.5
+    assert vae_stage.hard_pixel_error(error, 0.02).item() == pytest.approx(0.75)
+    assert vae_stage.hard_pixel_error(error, 1e-9).item() == pytest.approx(1.0)  # at least one pixel per clip
+    assert vae_stage.hard_pixel_error(error, 1.0).item() == pytest.approx(error.mean().item())
+
+
+def test_hard_pixel_weight_trains_and_is_reported(dataset, tmp_path):
+    report = train_vae(
+        dataset, tmp_path / "vae", image_steps=6, hard_pixel_weight=2.0, hard_pixel_fraction=0.05, **FAST
+    )
+    saved = json.loads((tmp_path / "vae" / REPORT_NAME).read_text())
+    assert (saved["hard_pixel_weight"], saved["hard_pixel_fraction"]) == (2.0, 0.05)
+    assert report.hard_pixel_weight == 2.0
+    plain = train_vae(dataset, tmp_path / "plain", image_steps=6, **FAST)
+    assert report.recon_start > plain.recon_start  # the worst pixels' term adds to the reconstruction loss
 
 
 def test_single_frame_convolutions_compute_what_wans_do():

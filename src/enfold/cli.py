@@ -214,7 +214,16 @@ def _cache(args: argparse.Namespace) -> int:
 def _train_vae(args: argparse.Namespace) -> int:
     from .train.vae_stage import train_vae
 
-    options = ("image_steps", "steps", "image_batch_size", "batch_size", "learning_rate", "kl_weight")
+    options = (
+        "image_steps",
+        "steps",
+        "image_batch_size",
+        "batch_size",
+        "learning_rate",
+        "kl_weight",
+        "hard_pixel_weight",
+        "hard_pixel_fraction",
+    )
     given = {k: getattr(args, k) for k in options if getattr(args, k) is not None}  # else train_vae's defaults
     config = resolve_config(args.preset, args.config, args.set or ())
     report = train_vae(args.dataset, args.output, preset=config, seed=args.seed, num_workers=args.num_workers, **given)
@@ -532,6 +541,10 @@ def build_parser() -> argparse.ArgumentParser:
     vae.add_argument("--batch-size", type=int)
     vae.add_argument("--learning-rate", type=float)
     vae.add_argument("--kl-weight", type=float)
+    vae.add_argument(
+        "--hard-pixel-weight", type=float, help="weight of the error over each clip's worst pixels (default 0: none)"
+    )
+    vae.add_argument("--hard-pixel-fraction", type=float, help="the share of pixels that counts as worst (0.01)")
     vae.add_argument("--seed", type=int, default=0)
     vae.add_argument("--num-workers", type=int, default=0)
     _add_model_source(vae)

@@ -14,7 +14,9 @@ A fresh VAE is trained the way Wan's was, images first:
   3. optionally (`steps`, 0 by default) steps on the full clips, which train the temporal mixing; until then the VAE
      stays frame-separable and `enfold cache` encodes each frame once (train/caches.frame_separable_positions).
 Loss: L1 + MSE between input and the reconstruction of a posterior sample, plus `kl_weight` times the KL of the
-posterior to N(0, I) (mean over latent elements). One AdamW over both phases, gradient clipping at 1.0, linear
+posterior to N(0, I) (mean over latent elements), plus, when `hard_pixel_weight` > 0, that weight times the same error
+averaged over each clip's worst `hard_pixel_fraction` of pixels (`hard_pixel_error`): a mean over the whole canvas
+lets a VAE drop a 1-3 px goal marker for almost nothing. One AdamW over both phases, gradient clipping at 1.0, linear
 warm-up then cosine decay.
 
 After training, the per-channel mean and std of the posterior means over `stats_clips` clips are stored in the VAE's
@@ -65,6 +67,8 @@ class VAEStageReport:
     batch_size: int
     learning_rate: float
     kl_weight: float
+    hard_pixel_weight: float  # weight of the worst pixels' error in the loss (0: plain mean)
+    hard_pixel_fraction: float
     seed: int
     train_clips: int  # windows the VAE trained on (one per frame of the training episodes)
     eval_clips: int  # clips of held-out episodes the PSNR is measured on
@@ -97,6 +101,8 @@ def train_vae(
     kl_weight: float = 1e-4,
     seed: int = 0,
     num_workers: int = 0,
+    hard_pixel_weight: float = 0.0,
+    hard_pixel_fraction: float = 0.01,
     log_every: int = 10,
     progress: bool = True,
     image_steps: int = 300,
@@ -108,10 +114,12 @@ def train_vae(
     """Train the preset's VAE on `dataset`'s clips and save it, with its latent statistics, to `output`.
 
     `image_steps` steps on single frames (batch `image_batch_size`), then `steps` steps on clips (batch
-    `batch_size`). Starts from `config.vae.pretrained` when the preset names one (fine-tuning as is, no inflation),
-    else from a fresh, inflated initialisation. PSNR on `eval_clips` clips of held-out episodes is measured before
-    training, after each phase (and every `eval_every` steps when > 0, in the loss curve); the latent statistics come
-    from `stats_clips` clips of the whole dataset. Refuses an existing `output`; a failed run leaves only
+    `batch_size`); `hard_pixel_weight` > 0 adds the error of each clip's worst `hard_pixel_fraction` of pixels to
+    the loss (see `vae_loss`). Starts from `config.vae.pretrained` when the preset names one (fine-tuning as is, no
+    inflation), else from a fresh, inflated initialisation. PSNR on `eval_clips` clips of held-out episodes is
+    measured before training, after each phase (and every `eval_every` steps when > 0, in the loss curve); the
+    latent statistics come from `stats_clips` clips of the whole dataset. Refuses an existing `output`; a failed run
+    leaves only
     `<output>.incomplete`.
     """
     started = time.perf_counter()
@@ -138,6 +146,11 @@ def train_vae(
             raise ValueError(f"{name} must be >= 0, got {value}")
     if learning_rate <= 0 or kl_weight < 0:
         raise ValueError(f"learning_rate must be > 0 and kl_weight >= 0, got {learning_rate} and {kl_weight}")
+    if hard_pixel_weight < 0 or not 0 < hard_pixel_fraction <= 1:
+        raise ValueError(
+            f"hard_pixel_weight must be >= 0 and hard_pixel_fraction in (0, 1], got {hard_pixel_weight} and "
+            f"{hard_pixel_fraction}"
+        )
     if output.exists():
         raise FileExistsError(f"{output} already exists; choose another output or remove it")
 
@@ -160,6 +173,8 @@ def train_vae(
         "batch_size": batch_size,
         "learning_rate": learning_rate,
         "kl_weight": kl_weight,
+        "hard_pixel_weight": hard_pixel_weight,
+        "hard_pixel_fraction": hard_pixel_fraction,
         "seed": seed,
     }
     _write_json(partial / REPORT_NAME, {"status": "running", **settings})
@@ -203,7 +218,7 @@ def train_vae(
             video = next(loader)
             if phase == "image":
                 video = video[:, :, :1].contiguous()  # the current frame of each clip, the whole canvas
-            loss, recon, kl = vae_loss(vae, video, kl_weight, noise)
+            loss, recon, kl = vae_loss(vae, video, kl_weight, noise, hard_pixel_weight, hard_pixel_fraction)
             if not torch.isfinite(loss.detach()):
                 raise FloatingPointError(f"non-finite VAE loss at {phase} step {phase_step}: {loss.item()}")
             optimizer.zero_grad(set_to_none=True)
@@ -248,6 +263,8 @@ def train_vae(
         batch_size=batch_size,
         learning_rate=learning_rate,
         kl_weight=kl_weight,
+        hard_pixel_weight=hard_pixel_weight,
+        hard_pixel_fraction=hard_pixel_fraction,
         seed=seed,
         train_clips=len(train_rows),
         eval_clips=len(eval_rows),
@@ -338,16 +355,36 @@ def start_near_deterministic(vae: Any, logvar: float = INITIAL_LOGVAR) -> None:
 
 
 def vae_loss(
-    vae: Any, video: torch.Tensor, kl_weight: float, generator: torch.Generator | None = None
+    vae: Any,
+    video: torch.Tensor,
+    kl_weight: float,
+    generator: torch.Generator | None = None,
+    hard_pixel_weight: float = 0.0,
+    hard_pixel_fraction: float = 0.01,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(total, reconstruction, kl) of (B, 3, T, H, W) clips in [0, 1]; the reconstruction decodes a posterior sample."""
+    """(total, reconstruction, kl) of (B, 3, T, H, W) clips in [0, 1]; the reconstruction decodes a posterior sample.
+
+    The reconstruction term is L1 + MSE over every pixel, plus `hard_pixel_weight` times the same error over each
+    clip's worst `hard_pixel_fraction` of pixels."""
     x = video * 2.0 - 1.0
     posterior = vae.encode(x).latent_dist
     z = posterior.mean + posterior.std * torch.randn(posterior.mean.shape, generator=generator).to(x.device)
     reconstruction = vae.decode(z).sample
-    recon = (reconstruction - x).abs().mean() + (reconstruction - x).square().mean()
+    error = (reconstruction - x).abs() + (reconstruction - x).square()  # (B, 3, T, H, W)
+    recon = error.mean()
+    if hard_pixel_weight > 0:
+        recon = recon + hard_pixel_weight * hard_pixel_error(error, hard_pixel_fraction)
     kl = 0.5 * (posterior.mean.square() + posterior.var - 1.0 - posterior.logvar).mean()
     return recon + kl_weight * kl, recon, kl
+
+
+def hard_pixel_error(error: torch.Tensor, fraction: float) -> torch.Tensor:
+    """Mean over clips of the mean per-pixel error (summed over colour) of each clip's worst `fraction` of pixels.
+
+    error: (B, C, T, H, W) >= 0. At least one pixel per clip counts."""
+    per_pixel = error.sum(1).flatten(1)  # (B, T * H * W)
+    k = max(1, round(fraction * per_pixel.shape[1]))
+    return per_pixel.topk(k, dim=1).values.mean() / error.shape[1]
 
 
 @torch.no_grad()
