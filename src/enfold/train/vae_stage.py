@@ -97,7 +97,7 @@ def train_vae(
     preset: str | EnfoldConfig = "tiny",
     steps: int = 0,
     batch_size: int = 4,
-    learning_rate: float = 6e-3,
+    learning_rate: float = 1e-3,  # at 6e-3 the demo's 600-step VAE stayed near its mean frame (README, "The recipe")
     kl_weight: float = 1e-4,
     seed: int = 0,
     num_workers: int = 0,
