@@ -61,7 +61,6 @@ class DemoBudget:
     vae_batch_size: int = 8
     vae_eval_clips: int = 8  # held-out clips of the PSNR check (before and after; 9 frames each, not cheap)
     vae_stats_clips: int = 64  # clips of the latent statistics
-    vae_hard_pixel_weight: float = 0.0  # weight of each clip's worst 1% of pixels in the VAE's loss (train_vae)
     train_steps: int = 1500
     batch_size: int = 16
     learning_rate: float = 1e-3
@@ -477,7 +476,6 @@ def _train_vae(data: Path, vae: Path, plan: DemoBudget, seed: int, progress: boo
         image_batch_size=plan.vae_batch_size,
         eval_clips=plan.vae_eval_clips,
         stats_clips=plan.vae_stats_clips,
-        hard_pixel_weight=plan.vae_hard_pixel_weight,
         seed=seed,
         progress=progress,
     )

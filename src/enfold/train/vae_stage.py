@@ -119,8 +119,7 @@ def train_vae(
     inflation), else from a fresh, inflated initialisation. PSNR on `eval_clips` clips of held-out episodes is
     measured before training, after each phase (and every `eval_every` steps when > 0, in the loss curve); the
     latent statistics come from `stats_clips` clips of the whole dataset. Refuses an existing `output`; a failed run
-    leaves only
-    `<output>.incomplete`.
+    leaves only `<output>.incomplete`.
     """
     started = time.perf_counter()
     config = get_preset(preset) if isinstance(preset, str) else preset
