@@ -158,6 +158,23 @@ def test_bad_arguments(dataset, tmp_path):
     assert not (tmp_path / "vae").exists() and not (tmp_path / "vae.incomplete").exists()
 
 
+def test_constant_psnr_of_a_predicted_image():
+    video = torch.full((2, 3, 3, 4, 4), 0.5)
+    assert vae_stage.constant_psnr(torch.full((3, 4, 4), 0.4), video) == pytest.approx(20.0, abs=1e-4)  # MSE 0.01
+
+
+def test_a_trained_vae_beats_the_mean_frame(trained):
+    _, report = trained
+    assert report.psnr_mean_frame > report.psnr_before  # a fresh VAE's grey is worse than the mean of the frames
+    assert report.psnr_after > report.psnr_mean_frame + vae_stage.MEAN_FRAME_MARGIN
+
+
+def test_a_vae_no_better_than_the_mean_frame_warns(dataset, tmp_path):
+    with pytest.warns(UserWarning, match="do not clearly beat the training clips' mean frame"):
+        report = train_vae(dataset, tmp_path / "vae", image_steps=1, **FAST)
+    assert report.psnr_after < report.psnr_mean_frame + vae_stage.MEAN_FRAME_MARGIN
+
+
 def test_hard_pixel_error_is_the_mean_of_each_clips_worst_pixels():
     error = torch.zeros(2, 3, 1, 10, 10)
     error[0, :, 0, 0, :2] = 1.0  # clip 0: two bad pixels (3 per pixel, over colour)

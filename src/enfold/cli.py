@@ -229,7 +229,8 @@ def _train_vae(args: argparse.Namespace) -> int:
     report = train_vae(args.dataset, args.output, preset=config, seed=args.seed, num_workers=args.num_workers, **given)
     print(
         f"wrote {report.output}: PSNR {report.psnr_before:.1f} -> {report.psnr_after:.1f} dB on {report.eval_clips} "
-        f"{report.eval_split} clips, {report.wall_seconds:.0f} s; train with --vae {report.output}"
+        f"{report.eval_split} clips (their mean frame: {report.psnr_mean_frame:.1f} dB), {report.wall_seconds:.0f} s; "
+        f"train with --vae {report.output}"
     )
     return 0
 

@@ -750,7 +750,12 @@ def write_report(output: str | Path) -> Path:
         vae = json.loads(vae_report.read_text())
         lines += [
             f"VAE stage: PSNR {vae['psnr_before']:.1f} -> {vae['psnr_after']:.1f} dB on {vae['eval_clips']} clips "
-            f"of {vae['eval_split']} ({vae['image_steps']} image steps, {vae['steps']} clip steps).",
+            f"of {vae['eval_split']} ({vae['image_steps']} image steps, {vae['steps']} clip steps)"
+            + (
+                f"; the training clips' mean frame scores {vae['psnr_mean_frame']:.1f} dB."
+                if "psnr_mean_frame" in vae
+                else "."
+            ),
             "",
         ]
     lines += ["## Training losses", ""]

@@ -33,6 +33,7 @@ import dataclasses
 import json
 import math
 import time
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +55,7 @@ REPORT_NAME = "vae_stage.json"
 HOLDOUT_FRACTION = 0.05  # episodes kept out of training for the PSNR check
 INITIAL_LOGVAR = -10.0  # a fresh VAE starts with a near-deterministic posterior (std 0.007, not 1)
 MAX_WARMUP = 20
+MEAN_FRAME_MARGIN = 1.0  # dB over the mean frame below which the stage warns that its latents carry little
 
 
 @dataclass
@@ -80,6 +82,7 @@ class VAEStageReport:
     psnr_before: float  # dB on the eval clips (reconstruction from the posterior mean), before training
     psnr_after_images: float | None  # after the image phase (None without one)
     psnr_after: float  # after both phases
+    psnr_mean_frame: float  # the training clips' mean canvas on the eval clips: a VAE that ignores its latents
     latents_mean: list[float]  # per channel, stored in the VAE's config
     latents_std: list[float]
     train_seconds: float
@@ -246,6 +249,14 @@ def train_vae(
     vae.eval()
 
     psnr_after = reconstruction_psnr(vae, eval_video)
+    psnr_mean_frame = constant_psnr(mean_canvas(windows, stats_rows, collate, batch_size), eval_video)
+    if psnr_after < psnr_mean_frame + MEAN_FRAME_MARGIN:
+        warnings.warn(
+            f"the VAE's reconstructions ({psnr_after:.1f} dB) do not clearly beat the training clips' mean frame "
+            f"({psnr_mean_frame:.1f} dB): its latents carry little of the scene, so the teacher sees little; "
+            "lower the learning rate or train longer (benchmarks/vae_fidelity.py shows what it keeps)",
+            stacklevel=2,
+        )
     mean, std = latent_statistics(vae, windows, stats_rows, collate, batch_size)
     vae.register_to_config(latents_mean=mean, latents_std=std)
     vae.save_pretrained(partial, safe_serialization=True)
@@ -275,6 +286,7 @@ def train_vae(
         psnr_before=psnr_before,
         psnr_after_images=psnr_after_images,
         psnr_after=psnr_after,
+        psnr_mean_frame=psnr_mean_frame,
         latents_mean=mean,
         latents_std=std,
         train_seconds=train_seconds,
@@ -399,6 +411,24 @@ def reconstruction_psnr(vae: Any, video: torch.Tensor, batch_size: int = 4) -> f
         values.extend((-10.0 * torch.log10(mse)).tolist())
     vae.train(was_training)
     return float(np.mean(values))
+
+
+@torch.no_grad()
+def mean_canvas(windows: EnfoldWindows, rows: np.ndarray, collate: _ClipCollate, batch_size: int) -> torch.Tensor:
+    """(3, H, W) mean over every frame of the clips at `rows`, in [0, 1]."""
+    total, count = None, 0
+    for start in range(0, len(rows), batch_size):
+        video = collate([windows[int(i)] for i in rows[start : start + batch_size]]).double()  # (B, 3, T, H, W)
+        frames = video.sum((0, 2))
+        total = frames if total is None else total + frames
+        count += video.shape[0] * video.shape[2]
+    return (total / count).float()
+
+
+def constant_psnr(prediction: torch.Tensor, video: torch.Tensor) -> float:
+    """Mean PSNR (dB) over (B, 3, T, H, W) clips of one (3, H, W) image predicted for every frame."""
+    mse = (video - prediction[None, :, None]).square().flatten(1).mean(1).clamp_min(1e-10)
+    return float((-10.0 * torch.log10(mse)).mean())
 
 
 @torch.no_grad()
