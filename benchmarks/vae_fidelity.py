@@ -20,11 +20,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from enfold.analysis.metrics import psnr
 from enfold.data.lerobot import LeRobotDataset
 from enfold.data.windows import EnfoldWindows
 from enfold.models.config import get_preset
 from enfold.models.vae import load_wan_vae
 from enfold.processor import compose_canvas
+from enfold.train.vae_stage import reconstruct
 
 
 def first_frames(dataset: LeRobotDataset, windows: EnfoldWindows, views) -> dict[str, torch.Tensor]:
@@ -39,17 +41,6 @@ def first_frames(dataset: LeRobotDataset, windows: EnfoldWindows, views) -> dict
         video = {name: torch.stack([s["video"][name][:1] for s in samples]) for name in samples[0]["video"]}
         frames[task] = compose_canvas(video, views).transpose(1, 2).float().div_(255.0)
     return frames
-
-
-@torch.no_grad()
-def reconstruct(vae, frames: torch.Tensor, batch_size: int = 8) -> torch.Tensor:
-    """Decode of the posterior mean, in [0, 1]."""
-    out = [vae.decode(vae.encode(c * 2 - 1).latent_dist.mode()).sample for c in frames.split(batch_size)]
-    return ((torch.cat(out) + 1) / 2).clamp(0, 1)
-
-
-def psnr(error: torch.Tensor) -> float:
-    return float(-10 * torch.log10(error.square().mean().clamp_min(1e-10)))
 
 
 def main() -> None:
@@ -71,11 +62,13 @@ def main() -> None:
         vae = load_wan_vae(name, config.vae).float().eval()
         for task, x in frames.items():
             varying = ((x - x.median(0).values).abs().amax(1, keepdim=True) > args.threshold).expand_as(x)
-            error = reconstruct(vae, x) - x
-            lost = ((error.abs() > args.threshold / 2) & varying).amax(1).sum() / varying[:, 0].sum().clamp_min(1)
+            coded = reconstruct(vae, x, batch_size=8)
+            off = (coded - x).abs() > args.threshold / 2
+            lost = (off & varying).amax(1).sum() / varying[:, 0].sum().clamp_min(1)
             share = varying[:, 0].float().mean().item()
-            rows[name].append((task, share, psnr(error), psnr(error[varying]), lost.item()))
-            pictures[task].append(x[0, :, 0] + error[0, :, 0])
+            scores = psnr(coded.numpy(), x.numpy()), psnr(coded[varying].numpy(), x[varying].numpy())
+            rows[name].append((task, share, *scores, lost.item()))
+            pictures[task].append(coded[0, :, 0])
     for i, task in enumerate(frames):
         cells = [f"{rows[n][i][2]:6.2f} / {rows[n][i][3]:6.2f} dB, {rows[n][i][4]:4.0%}" for n in names]
         print(f"{task[:45]:<45} {rows[names[0]][i][1]:>8.1%}  " + "  ".join(f"{c:>26}" for c in cells))

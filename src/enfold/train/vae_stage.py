@@ -403,14 +403,16 @@ def reconstruction_psnr(vae: Any, video: torch.Tensor, batch_size: int = 4) -> f
     """Mean PSNR (dB, pixels in [0, 1]) over clips of their reconstruction from the posterior mean."""
     was_training = vae.training
     vae.eval()
-    values = []
-    for clip in video.split(batch_size):
-        x = clip * 2.0 - 1.0
-        out = (vae.decode(vae.encode(x).latent_dist.mode()).sample + 1.0) / 2.0
-        mse = (out.clamp(0.0, 1.0) - clip).square().flatten(1).mean(1).clamp_min(1e-10)
-        values.extend((-10.0 * torch.log10(mse)).tolist())
+    mse = (reconstruct(vae, video, batch_size) - video).square().flatten(1).mean(1).clamp_min(1e-10)
     vae.train(was_training)
-    return float(np.mean(values))
+    return float((-10.0 * torch.log10(mse)).mean())
+
+
+@torch.no_grad()
+def reconstruct(vae: Any, video: torch.Tensor, batch_size: int = 4) -> torch.Tensor:
+    """(B, 3, T, H, W) clips in [0, 1] coded to the posterior mean and decoded, clamped to [0, 1]."""
+    out = [vae.decode(vae.encode(clip * 2.0 - 1.0).latent_dist.mode()).sample for clip in video.split(batch_size)]
+    return ((torch.cat(out) + 1.0) / 2.0).clamp(0.0, 1.0)
 
 
 @torch.no_grad()
