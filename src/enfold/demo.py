@@ -118,7 +118,8 @@ BUDGETS: dict[str, DemoBudget] = {
         name="long",
         demos_per_task=30,
         # 80 of each hard task: over two training seeds Enfold 75.0 / 70.0%, action-only 69.0 / 83.5% (at 30: 71.0
-        # and 68.5%, one seed); a hand run on other seeds gave 75.0 / 69.5% and 78.5% (README, "The demo's numbers")
+        # and 68.5%, one seed); a hand run on other seeds gave 75.0 / 69.5% and 78.5%; on machine C with the VAE at
+        # lr 1e-3, 72.5 / 73.0% (README, "The demo's numbers")
         task_demos=(("peg-insert-side-v3", 80), ("pick-place-v3", 80), ("push-v3", 80), ("reach-v3", 80)),
         vae_image_steps=1600,
         vae_batch_size=4,
