@@ -403,9 +403,9 @@ def reconstruction_psnr(vae: Any, video: torch.Tensor, batch_size: int = 4) -> f
     """Mean PSNR (dB, pixels in [0, 1]) over clips of their reconstruction from the posterior mean."""
     was_training = vae.training
     vae.eval()
-    mse = (reconstruct(vae, video, batch_size) - video).square().flatten(1).mean(1).clamp_min(1e-10)
+    value = mean_clip_psnr(reconstruct(vae, video, batch_size) - video)
     vae.train(was_training)
-    return float((-10.0 * torch.log10(mse)).mean())
+    return value
 
 
 @torch.no_grad()
@@ -429,7 +429,12 @@ def mean_canvas(windows: EnfoldWindows, rows: np.ndarray, collate: _ClipCollate,
 
 def constant_psnr(prediction: torch.Tensor, video: torch.Tensor) -> float:
     """Mean PSNR (dB) over (B, 3, T, H, W) clips of one (3, H, W) image predicted for every frame."""
-    mse = (video - prediction[None, :, None]).square().flatten(1).mean(1).clamp_min(1e-10)
+    return mean_clip_psnr(video - prediction[None, :, None])
+
+
+def mean_clip_psnr(error: torch.Tensor) -> float:
+    """Mean over clips (the first dimension) of each clip's PSNR in dB, from its pixel errors in [0, 1] units."""
+    mse = error.square().flatten(1).mean(1).clamp_min(1e-10)
     return float((-10.0 * torch.log10(mse)).mean())
 
 
