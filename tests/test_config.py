@@ -53,6 +53,10 @@ def test_overrides_are_typed_and_checked():
     assert isinstance(config.loss.lambda_r2g, float) and config.training.random_shift == 4
     assert config.vae.pretrained == "/some/dir" and config.generator.pretrained is None
     assert apply_overrides(base, []) == base
+    # fields that must change together are checked once, after the last assignment, in either order
+    for pair in (["vae.dim_mult=[1,2,4]", "vae.temporal_downsample=[true,true]"],) * 2:
+        assert apply_overrides(base, pair).vae.spatial_compression == 4
+        pair.reverse()
     bad = {
         "encoder.stemm=conv": r"unknown config key 'encoder.stemm'; did you mean encoder.stem",
         "action_head.num_layers=four": r"'action_head.num_layers' takes int, got 'four'",
@@ -61,6 +65,8 @@ def test_overrides_are_typed_and_checked():
         "encoder=3": r"'encoder' takes EncoderConfig",
         "views=[]": r"unknown config key 'views'",
         "loss": r"not of the form dotted.key=value",
+        "name.x=1": r"'name' is a str, not a section",
+        "vae.dim_mult=[1,2,4]": r"vae.temporal_downsample needs one entry per downsampling stage",
         "encoder.stem=pixels": r"encoder.stem must be 'patch' or 'conv'",  # the config's own validation still runs
     }
     for assignment, match in bad.items():

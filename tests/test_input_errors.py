@@ -82,6 +82,8 @@ def test_invalid_presets_are_refused():
         tiny.replace(views=(ViewLayout("a", 64, 64), ViewLayout("a", 64, 64, 0, 64)))
     with pytest.raises(ValueError, match="generator tap 9 outside"):
         tiny.replace(generator=dataclasses.replace(tiny.generator, tap_layers=(9,)))
+    with pytest.raises(ValueError, match=r"vae.temporal_downsample needs one entry per downsampling stage.*= 2"):
+        tiny.replace(vae=dataclasses.replace(tiny.vae, dim_mult=(1, 2, 4)))
     with pytest.raises(ValueError, match="unknown preset 'nope'"):
         get_preset("nope")
     with pytest.raises(ValueError, match=r"unknown config key 'encoder.hiden_size'; did you mean encoder.hidden_size"):

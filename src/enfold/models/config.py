@@ -407,7 +407,13 @@ def _validate(config: EnfoldConfig) -> None:
     p = config.encoder.patch_size
     if h % p or w % p:
         raise ValueError(f"{name}: canvas {h}x{w} is not divisible by the encoder patch size {p}")
-    s = config.vae.spatial_compression
+    vae = config.vae
+    if len(vae.temporal_downsample) != len(vae.dim_mult) - 1:  # Wan reads one flag per downsampling stage
+        raise ValueError(
+            f"{name}: vae.temporal_downsample needs one entry per downsampling stage, len(vae.dim_mult) - 1 = "
+            f"{len(vae.dim_mult) - 1}; got {list(vae.temporal_downsample)} for vae.dim_mult {list(vae.dim_mult)}"
+        )
+    s = vae.spatial_compression
     _, ph, pw = config.generator.patch_size
     if h % (s * ph) or w % (s * pw):
         raise ValueError(f"{name}: canvas {h}x{w} is not divisible by VAE compression x generator patch ({s * ph})")
@@ -610,7 +616,10 @@ PRESETS: dict[str, EnfoldConfig] = {
 def apply_overrides(config: EnfoldConfig, assignments: Iterable[str]) -> EnfoldConfig:
     """`config` with `dotted.key=value` assignments applied, e.g. "encoder.stem=conv", "action_head.num_layers=4",
     "encoder.stem_channels=[16,32,64]", "vae.pretrained=null". Values are JSON (a bare word is a string); each is
-    checked against its field's type, and an unknown key is an error that lists the nearest names."""
+    checked against its field's type, and an unknown key is an error that lists the nearest names. The whole
+    config is validated once, after the last assignment, so fields that must change together (vae.dim_mult with
+    vae.temporal_downsample) can be set one after the other."""
+    fields = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
     for assignment in assignments:
         key, sep, raw = assignment.partition("=")
         if not sep or not key.strip():
@@ -620,18 +629,29 @@ def apply_overrides(config: EnfoldConfig, assignments: Iterable[str]) -> EnfoldC
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
-        config = _override(config, path, value, key.strip())
-    return config
+        name, key = path[0], key.strip()
+        _check_key(EnfoldConfig, name, key)
+        if len(path) == 1:
+            fields[name] = _typed(value, get_type_hints(EnfoldConfig)[name], key)
+        elif dataclasses.is_dataclass(fields[name]):
+            fields[name] = _override(fields[name], path[1:], value, key)
+        else:
+            raise ValueError(f"config key {key!r}: {name!r} is a {type(fields[name]).__name__}, not a section")
+    return dataclasses.replace(config, **fields)
+
+
+def _check_key(cls: type, name: str, key: str) -> None:
+    if name not in get_type_hints(cls) or name == "views":
+        known = [k for k in _dotted_keys(EnfoldConfig) if k != "views"]
+        near = difflib.get_close_matches(key, known, n=3, cutoff=0.5)
+        hint = f"; did you mean {', '.join(near)}?" if near else f"; known keys: {', '.join(known)}"
+        raise ValueError(f"unknown config key {key!r}{hint}")
 
 
 def _override(node: Any, path: list[str], value: Any, key: str) -> Any:
     hints = get_type_hints(type(node))
     name = path[0]
-    if name not in hints or name == "views":
-        known = [k for k in _dotted_keys(EnfoldConfig) if k != "views"]
-        near = difflib.get_close_matches(key, known, n=3, cutoff=0.5)
-        hint = f"; did you mean {', '.join(near)}?" if near else f"; known keys: {', '.join(known)}"
-        raise ValueError(f"unknown config key {key!r}{hint}")
+    _check_key(type(node), name, key)
     if len(path) > 1:
         child = getattr(node, name)
         if not dataclasses.is_dataclass(child):
