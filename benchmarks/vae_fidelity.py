@@ -23,7 +23,7 @@ import torch
 from enfold.analysis.metrics import psnr
 from enfold.data.lerobot import LeRobotDataset
 from enfold.data.windows import EnfoldWindows
-from enfold.models.config import apply_overrides, get_preset
+from enfold.models.config import resolve_config
 from enfold.models.vae import load_wan_vae
 from enfold.processor import compose_canvas
 from enfold.train.vae_stage import reconstruct
@@ -47,13 +47,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", required=True)
     parser.add_argument("--vae", nargs="+", required=True, help="VAE directories (enfold train-vae outputs)")
-    parser.add_argument("--preset", default="tiny")
+    parser.add_argument("--preset", help="the preset the VAEs were trained with (default tiny)")
+    parser.add_argument("--config", help="or the config file they were trained with (its views, its VAE)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="as train-vae's (vae.z_dim=16)")
     parser.add_argument("--threshold", type=float, default=0.15, help="of the [0, 1] range")
     parser.add_argument("--figure", help="PNG of each task's first frame and its reconstructions")
     args = parser.parse_args()
 
-    config = apply_overrides(get_preset(args.preset), args.set)
+    config = resolve_config(args.preset, args.config, args.set)
     dataset = LeRobotDataset(args.dataset)
     frames = first_frames(dataset, EnfoldWindows(dataset, config, labelled=False), config.views)
     names = [str(Path(v)) for v in args.vae]
