@@ -54,9 +54,9 @@ def test_overrides_are_typed_and_checked():
     assert config.vae.pretrained == "/some/dir" and config.generator.pretrained is None
     assert apply_overrides(base, []) == base
     # fields that must change together are checked once, after the last assignment, in either order
-    for pair in (["vae.dim_mult=[1,2,4]", "vae.temporal_downsample=[true,true]"],) * 2:
-        assert apply_overrides(base, pair).vae.spatial_compression == 4
-        pair.reverse()
+    coupled = ["vae.dim_mult=[1,2,4]", "vae.temporal_downsample=[true,true]"]
+    for order in (coupled, coupled[::-1]):
+        assert apply_overrides(base, order).vae.spatial_compression == 4
     bad = {
         "encoder.stemm=conv": r"unknown config key 'encoder.stemm'; did you mean encoder.stem",
         "action_head.num_layers=four": r"'action_head.num_layers' takes int, got 'four'",
