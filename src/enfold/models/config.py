@@ -629,15 +629,9 @@ def apply_overrides(config: EnfoldConfig, assignments: Iterable[str]) -> EnfoldC
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
-        name, key = path[0], key.strip()
-        _check_key(EnfoldConfig, name, key)
-        if len(path) == 1:
-            fields[name] = _typed(value, get_type_hints(EnfoldConfig)[name], key)
-        elif dataclasses.is_dataclass(fields[name]):
-            fields[name] = _override(fields[name], path[1:], value, key)
-        else:
-            raise ValueError(f"config key {key!r}: {name!r} is a {type(fields[name]).__name__}, not a section")
-    return dataclasses.replace(config, **fields)
+        name = path[0]
+        fields[name] = _new_field(EnfoldConfig, name, fields.get(name), path[1:], value, key.strip())
+    return dataclasses.replace(config, **fields)  # the one validation
 
 
 def _check_key(cls: type, name: str, key: str) -> None:
@@ -648,16 +642,15 @@ def _check_key(cls: type, name: str, key: str) -> None:
         raise ValueError(f"unknown config key {key!r}{hint}")
 
 
-def _override(node: Any, path: list[str], value: Any, key: str) -> Any:
-    hints = get_type_hints(type(node))
-    name = path[0]
-    _check_key(type(node), name, key)
-    if len(path) > 1:
-        child = getattr(node, name)
-        if not dataclasses.is_dataclass(child):
-            raise ValueError(f"config key {key!r}: {name!r} is a {type(child).__name__}, not a section")
-        return dataclasses.replace(node, **{name: _override(child, path[1:], value, key)})
-    return dataclasses.replace(node, **{name: _typed(value, hints[name], key)})
+def _new_field(owner: type, name: str, current: Any, rest: list[str], value: Any, key: str) -> Any:
+    """The value field `name` of an `owner` section takes when `key` (its dotted path, `rest` below it) is set."""
+    _check_key(owner, name, key)
+    if not rest:
+        return _typed(value, get_type_hints(owner)[name], key)
+    if not dataclasses.is_dataclass(current):
+        raise ValueError(f"config key {key!r}: {name!r} is a {type(current).__name__}, not a section")
+    child = _new_field(type(current), rest[0], getattr(current, rest[0], None), rest[1:], value, key)  # checked there
+    return dataclasses.replace(current, **{rest[0]: child})
 
 
 def _typed(value: Any, hint: Any, key: str) -> Any:
