@@ -39,7 +39,8 @@ def test_study_plans():
     assert (scarce.labelled_per_task, scarce.video_per_task, scarce.seeds) == (1, 30, 3)
     assert scarce.runs()["enfold+video"] == StudyRun("multi-level", with_video=True)
     assert scarce.runs()["frozen-encoder"] == StudyRun("multi-level", overrides=("loss.lambda_g2r=0",))
-    assert scarce.evaluated() == ("enfold+video", "enfold", "frozen-encoder", "action-only")
+    assert scarce.runs()["action-only+shift"] == StudyRun("action-only", overrides=("training.random_shift=4",))
+    assert scarce.evaluated() == ("enfold+video", "enfold", "frozen-encoder", "action-only+shift", "action-only")
     one = study_plan("scarce-labels", seeds=2, labelled_per_task=3, video_per_task=40, video_ratio=0.75)
     assert (one.labelled_per_task, one.video_per_task, one.video_ratio, one.seeds) == (3, 40, 0.75, 2)
     headed = study_plan("scarce-labels", head_steps=1500)  # a fresh action head over each run's frozen encoder
@@ -71,7 +72,9 @@ def test_study_plans():
         "frozen-encoder seed 0",
         "enfold seed 1",
         "frozen-encoder seed 1",
+        "action-only+shift seed 0",
         "action-only seed 0",
+        "action-only+shift seed 1",
         "action-only seed 1",
     ]
 
@@ -131,6 +134,9 @@ def test_scarce_label_study_smoke_mixes_the_videos(tmp_path, capsys):
     assert frozen["overrides"] == [tail, "loss.lambda_g2r=0"] and alone["overrides"] == [tail]
     assert "the last 1 of them the action head's alone" in report
     assert "| frozen-encoder |" in report and "- enfold - frozen-encoder:" in report
+    shifted = json.loads((out / "runs" / "action-only+shift-seed0" / "run_config.json").read_text())["train"]
+    assert shifted["variant"] == "action-only" and shifted["overrides"] == [tail, "training.random_shift=4"]
+    assert "Against action-only with random shift:" in report and "- enfold+video - action-only+shift:" in report
 
 
 def test_study_trains_runs_side_by_side(tmp_path):
