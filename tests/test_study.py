@@ -12,7 +12,7 @@ import pytest
 
 from enfold.cli import main
 from enfold.io import DirectoryLocked, lock_directory
-from enfold.study import StudyRun, _train, longest_first, paired_bootstrap, run_study, study_plan, verdict
+from enfold.study import StudyRun, _ratio, _train, longest_first, paired_bootstrap, run_study, study_plan, verdict
 
 
 def test_paired_bootstrap_intervals():
@@ -187,3 +187,9 @@ def test_side_by_side_wall_time_adds_up_over_invocations():
     if clock.cpu is not None:  # Linux: weighted by time, 10 s at 50% and 30 s at this machine's share (0-100%)
         assert 0 <= first["cpu_steal"] <= 1 and 0.125 <= resumed["cpu_steal"] <= 0.875
     assert _add_wall({"seconds": 10.0, "cpu_steal": 0.5}, 30.0, None)["cpu_steal"] is None  # unknown stays unknown
+
+
+def test_report_ratio_names_a_zero_baseline_instead_of_dividing():
+    assert _ratio(0.312, 0.3) == "1.04x"
+    assert _ratio(0.0, 0.0) == "undefined (both 0%)"
+    assert _ratio(0.1, 0.0) == "unbounded (the baseline 0%)"

@@ -497,9 +497,9 @@ def write_study_report(output: str | Path) -> Path:
             for b in (baseline, shifted)
         }
         lines += [
-            f"Enfold with the videos / action-only: {ratio['enfold+video', baseline]:.2f}x (aim: >= 2x); Enfold on"
-            f" the labels alone / action-only: {ratio['enfold', baseline]:.2f}x. Against action-only with random"
-            f" shift: {ratio['enfold+video', shifted]:.2f}x and {ratio['enfold', shifted]:.2f}x.",
+            f"Enfold with the videos / action-only: {ratio['enfold+video', baseline]} (aim: >= 2x); Enfold on"
+            f" the labels alone / action-only: {ratio['enfold', baseline]}. Against action-only with random"
+            f" shift: {ratio['enfold+video', shifted]} and {ratio['enfold', shifted]}.",
             "",
         ]
         pairs = [("enfold+video", "enfold"), ("enfold+video", "action-only"), ("enfold", "action-only")]
@@ -554,9 +554,11 @@ def _psnr_section(output: Path, plan: StudyPlan) -> list[str]:
     return lines
 
 
-def _ratio(a: float, b: float) -> float:
-    """a / b, infinite where b is 0 (a success rate over one of 0)."""
-    return a / b if b > 0 else float("inf")
+def _ratio(a: float, b: float) -> str:
+    """a / b of two success rates, as the report writes it ("1.04x"; no number where b is 0)."""
+    if b > 0:
+        return f"{a / b:.2f}x"
+    return "undefined (both 0%)" if a == 0 else "unbounded (the baseline 0%)"
 
 
 def _signed(d: tuple[float, float, float]) -> str:
