@@ -504,8 +504,7 @@ def write_study_report(output: str | Path) -> Path:
         ]
         pairs = [("enfold+video", "enfold"), ("enfold+video", "action-only"), ("enfold", "action-only")]
         pairs += [("enfold", "frozen-encoder"), ("frozen-encoder", "action-only")]
-        pairs += [("enfold+video", "action-only+shift"), ("enfold", "action-only+shift")]
-        pairs += [("action-only+shift", "action-only")]
+        pairs += [("enfold+video", shifted), ("enfold", shifted), (shifted, baseline)]
         for better, worse in pairs:
             d = paired_bootstrap(success[better][0], success[worse][0])
             lines.append(f"- {better} - {worse}: {_signed(d)}, {verdict(d[1], d[2])}")
