@@ -516,3 +516,28 @@ def test_head_tail_in_two_fsdp_processes_moves_the_action_head_alone(dataset, tm
     still = [k for k in before if not k.startswith("action_head.")]
     assert still and all(torch.equal(before[k], after[k]) for k in still)  # sharded and still exactly unmoved
     assert all(not torch.equal(before[k], after[k]) for k in after if k.startswith("action_head.blocks"))
+
+
+def test_fsdp_train_frees_its_shards_before_the_process_group_ends(dataset, tmp_path):
+    """Sharded weights left in garbage cycles past `destroy_process_group` are torn down at interpreter exit, where
+    gloo can abort a finished rank: `train` collects them while the group is alive (measured before: 421 DTensors)."""
+    probe = tmp_path / "probe.py"
+    probe.write_text(
+        textwrap.dedent(f"""
+        import gc
+        import torch
+        from torch.distributed.tensor import DTensor
+        from enfold.train.trainer import TrainConfig, train
+        train(TrainConfig(dataset={dataset!r}, output={str(tmp_path / "run")!r}, batch_size=4, warmup_steps=2,
+                          learning_rate=1e-3, steps=1, save_every=1, distributed="fsdp", progress=False))
+        left = sum(isinstance(o, DTensor) for o in gc.get_objects())
+        print(f"rank {{torch.distributed.is_initialized()}} {{left}} DTensors", flush=True)
+    """)
+    )
+    torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
+    done = subprocess.run(
+        [torchrun, "--standalone", "--nproc_per_node", "2", str(probe)], capture_output=True, text=True, timeout=240,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.split("\n").count("rank False 0 DTensors") == 2, done.stdout

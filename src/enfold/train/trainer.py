@@ -269,24 +269,37 @@ def train(cfg: TrainConfig, before_step: Callable[[int], None] | None = None) ->
         bar.close()
         if logger:
             logger.close()
-    control = None
-    if not cfg.generator_warmup:  # the warm-up exports no control policy: its encoder and head never trained
-        full = _gathered(run, optimizer=False)  # FSDP: every process takes part in gathering the weights
-        if run.main:
-            unwrapped = run.accelerator.unwrap_model(run.ddp_model)
-            ema, weights = (full["ema"], full["model"]) if full else (run.ema, None)
-            records = [recorded_env_config(d) for d in run.datasets]
-            env_config = records[0] if all(r == records[0] for r in records) else None  # simulators differ: none
-            control = export_control(run.run_dir, unwrapped, run.normalizer, ema, env_config, state_dict=weights)
+    control = None if cfg.generator_warmup else _export(run)  # the warm-up's encoder and head never trained
     run.accelerator.wait_for_everyone()
-    if run.accelerator.num_processes > 1:  # destroy the process group now: left to exit, a rank once aborted
-        run.accelerator.end_training()  # ("terminate called without an active exception") after a finished run
     wall = time.perf_counter() - clock["started"]
     tail_from = run.tail_from if run.tail_from < run.total_steps else None
-    return TrainResult(
+    result = TrainResult(
         run.run_dir, state.step, first or {}, last, wall, run.last_checkpoint, control, _passes(run), len(run.windows),
         tail_from,
     )  # fmt: skip
+    if run.accelerator.num_processes > 1:
+        # Free what holds the process group (sharded weights, optimizer, the batch stream's loaders), then destroy
+        # it. Left to the interpreter's exit, gloo's threads can touch those objects mid-teardown and abort a rank
+        # that has finished ("terminate called without an active exception", SIGABRT; seen once in CI).
+        accelerator = run.accelerator
+        stream.close()
+        del run, stream
+        accelerator.free_memory()  # accelerate's own references to the prepared model and optimizer; collects
+        accelerator.wait_for_everyone()  # every rank has freed its shards before any rank shuts the group down
+        accelerator.end_training()
+    return result
+
+
+def _export(run: _Run) -> Path | None:
+    """The control export (the main process writes it; FSDP: every process takes part in gathering the weights)."""
+    full = _gathered(run, optimizer=False)
+    if not run.main:
+        return None
+    ema, weights = (full["ema"], full["model"]) if full else (run.ema, None)
+    records = [recorded_env_config(d) for d in run.datasets]
+    env_config = records[0] if all(r == records[0] for r in records) else None  # simulators differ: none
+    unwrapped = run.accelerator.unwrap_model(run.ddp_model)
+    return export_control(run.run_dir, unwrapped, run.normalizer, ema, env_config, state_dict=weights)
 
 
 def _passes(run: _Run) -> float:
