@@ -312,33 +312,9 @@ def test_dataset_errors_before_any_model_is_built(dataset, tmp_path, capsys):
 
 def test_two_process_ddp_on_cpu(dataset, tmp_path):
     run = tmp_path / "ddp"
-    torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
-    command = [
-        torchrun,
-        "--standalone",
-        "--nproc_per_node",
-        "2",
-        "-m",
-        "enfold.cli",
-        "train",
-        "--dataset",
-        dataset,
-        "--output",
-        str(run),
-        "--steps",
-        "3",
-        "--batch-size",
-        "4",
-        "--save-every",
-        "3",
-        "--warmup-steps",
-        "1",
-    ]
     start = time.monotonic()
-    done = subprocess.run(
-        command, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"}
-    )
-    assert done.returncode == 0, done.stderr[-3000:]
+    _torchrun("-m", "enfold.cli", "train", "--dataset", dataset, "--output", str(run), "--steps", "3", "--batch-size",
+              "4", "--save-every", "3", "--warmup-steps", "1", timeout=300)  # fmt: skip
     assert time.monotonic() - start < 300
     state = json.loads((run / "checkpoints/step-000003/training_state/state.json").read_text())
     assert state["world_size"] == 2 and state["samples_seen"] == 12
@@ -374,15 +350,21 @@ FSDP_ARGS = dict(steps=4, save_every=2, keep_last=4, ema_decay=0.5)  # EMA: larg
 
 def _torchrun_train(dataset, run, *extra):
     """`enfold train` of the tiny preset in 2 processes on CPU (gloo), FSDP2, global batch 4 (2 per process)."""
-    torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
-    command = [torchrun, "--standalone", "--nproc_per_node", "2", "-m", "enfold.cli", "train", "--dataset", dataset,
+    command = ["-m", "enfold.cli", "train", "--dataset", dataset,
                "--output", str(run), "--batch-size", "4", "--warmup-steps", "2", "--learning-rate", "1e-3",
                "--log-every", "1", "--distributed", "fsdp", "--steps", str(FSDP_ARGS["steps"]),
                "--save-every", str(FSDP_ARGS["save_every"]), "--keep-last", str(FSDP_ARGS["keep_last"]),
                "--ema-decay", str(FSDP_ARGS["ema_decay"]), *extra]  # fmt: skip
+    return _torchrun(*command)
+
+
+def _torchrun(*args: str, timeout: int = 240) -> subprocess.CompletedProcess:
+    """`torchrun` of 2 processes on CPU (gloo), one thread each; asserts that both exit 0."""
+    torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
     done = subprocess.run(
-        command, capture_output=True, text=True, timeout=240, env={**os.environ, "OMP_NUM_THREADS": "1"}
-    )
+        [torchrun, "--standalone", "--nproc_per_node", "2", *args], capture_output=True, text=True, timeout=timeout,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
     return done
 
@@ -534,10 +516,5 @@ def test_fsdp_train_frees_its_shards_before_the_process_group_ends(dataset, tmp_
         print(f"rank {{torch.distributed.is_initialized()}} {{left}} DTensors", flush=True)
     """)
     )
-    torchrun = shutil.which("torchrun", path=os.path.dirname(sys.executable))
-    done = subprocess.run(
-        [torchrun, "--standalone", "--nproc_per_node", "2", str(probe)], capture_output=True, text=True, timeout=240,
-        env={**os.environ, "OMP_NUM_THREADS": "1"},
-    )  # fmt: skip
-    assert done.returncode == 0, done.stderr[-3000:]
+    done = _torchrun(str(probe))
     assert done.stdout.split("\n").count("rank False 0 DTensors") == 2, done.stdout
